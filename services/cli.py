@@ -1,0 +1,73 @@
+"""The ``ibvs`` command: one console script, one subcommand per task.
+
+Each subcommand lives in its own module under ``services``, is listed in ``COMMANDS`` with
+its one-line help, and exposes::
+
+    def add_arguments(parser: argparse.ArgumentParser) -> None
+    def run(args: argparse.Namespace) -> int   # exit status
+
+Modules are imported only when their subcommand runs, so ``ibvs --help`` stays fast and a
+subcommand never pays for another's imports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from common.errors import UserError
+
+# subcommand -> (module under `services`, one-line help); `ibvs --help` shows them in this order.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "render": ("services.render", "render one simulated camera frame to a PNG"),
+    "corners": ("services.corners", "run the corner extractor on image files"),
+    "robot-adapter": ("services.robot_adapter", "the KRC-1 external-control emulation (12 ms)"),
+    "record": ("services.recorder", "record every message of the cell to MCAP"),
+}
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    lines = [f"  {name:<16} {text}" for name, (_, text) in COMMANDS.items()]
+    return argparse.ArgumentParser(
+        prog="ibvs",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Robust uncalibrated image-based visual servoing for a sunroof-fitting cell.",
+        epilog="commands:\n" + "\n".join(lines) + "\n\nRun `ibvs COMMAND --help` for details.",
+        usage="ibvs [-h] COMMAND [ARGS...]",
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``ibvs`` console script; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        _top_parser().print_help()
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"ibvs: error: unknown command {name!r}; run `ibvs --help` for the list",
+              file=sys.stderr)
+        return 2
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+    except ModuleNotFoundError as exc:
+        if exc.name != COMMANDS[name][0]:
+            raise
+        print(f"ibvs: error: command {name!r} is not built yet in this version", file=sys.stderr)
+        return 2
+    parser = argparse.ArgumentParser(prog=f"ibvs {name}", description=COMMANDS[name][1])
+    module.add_arguments(parser)
+    args = parser.parse_args(rest)
+    try:
+        return int(module.run(args) or 0)
+    except UserError as exc:
+        print(f"ibvs {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
