@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "corners": ("services.corners", "run the corner extractor on image files"),
     "robot-adapter": ("services.robot_adapter", "the KRC-1 external-control emulation (12 ms)"),
     "record": ("services.recorder", "record every message of the cell to MCAP"),
+    "launch": ("services.launch", "start and supervise the services of one host"),
+    "zenoh-router": ("services.zrouter", "a Zenoh router for discovery between hosts"),
 }
 
 
