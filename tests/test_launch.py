@@ -1,0 +1,124 @@
+"""The launcher: host-file validation, backoff, and real supervised processes."""
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from common.errors import ConfigError, UserError
+from common.hostfile import Backoff, parse_host
+from services.launch import ROUTER_SERVICE, Launcher, load_host_file, service_argv
+
+HOST = {
+    "host": {"name": "h", "cell": "c9"},
+    "zenoh": {"router": "tcp/127.0.0.1:7447", "connect": ["tcp/10.0.0.2:7447"]},
+    "service": [{"name": "robot-adapter", "args": ["robot-adapter", "--mode", "lockstep"]}],
+}
+
+
+def _wait_for(condition, timeout_s=20.0, poll=None):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if poll:
+            poll()
+        if condition():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_host_file_is_validated_with_messages_naming_the_key():
+    with pytest.raises(ConfigError, match="zenoh.router"):
+        parse_host({**HOST, "zenoh": {"router": "127.0.0.1:7447"}})
+    with pytest.raises(ConfigError, match="unique"):
+        parse_host({**HOST, "service": HOST["service"] * 2})
+    with pytest.raises(ConfigError, match="no \\[\\[service\\]\\]"):
+        parse_host({**HOST, "service": []})
+    with pytest.raises(ConfigError, match="args"):
+        parse_host({**HOST, "service": [{"name": "x", "args": []}]})
+
+
+def test_service_command_line_gets_cell_router_and_a_free_listen_port(tmp_path):
+    spec = parse_host(HOST)
+    argv = service_argv(spec, spec.services[0], tmp_path / "cell.toml", python="py")
+    assert argv[:4] == ["py", "-m", "services.cli", "robot-adapter"]
+    joined = " ".join(argv)
+    assert "--cell c9" in joined and "--listen tcp/127.0.0.1:0" in joined
+    assert "--connect tcp/127.0.0.1:7447 --connect tcp/10.0.0.2:7447" in joined
+    assert f"--config {tmp_path / 'cell.toml'}" in joined
+
+
+def test_backoff_doubles_to_a_cap_and_resets_after_a_stable_run():
+    b = Backoff(initial_s=0.5, max_s=4.0, stable_s=60.0)
+    assert [b.delay_s(n) for n in (1, 2, 3, 4, 5)] == [0.5, 1.0, 2.0, 4.0, 4.0]
+    assert b.failures_after_exit(3, ran_for_s=1.0) == 4
+    assert b.failures_after_exit(3, ran_for_s=61.0) == 1
+
+
+def test_bad_host_files_give_one_clear_error(tmp_path):
+    with pytest.raises(UserError, match="does not exist"):
+        load_host_file(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[host\nname=")
+    with pytest.raises(UserError, match="not valid TOML"):
+        load_host_file(bad)
+
+
+def _launcher_with_scripts(tmp_path: Path, scripts: dict[str, str]) -> Launcher:
+    host = {"host": {"name": "t"}, "zenoh": {"router": ""},
+            "service": [{"name": n, "args": ["x"]} for n in scripts]}
+    launcher = Launcher(parse_host(host), None, tmp_path / "logs",
+                        backoff=Backoff(initial_s=0.05, max_s=0.2), stop_timeout_s=5.0,
+                        echo=lambda _line: None)
+    for child in launcher.children:
+        child.argv = [sys.executable, "-c", scripts[child.service.name]]
+    return launcher
+
+
+def test_crashing_service_is_restarted_and_a_clean_stop_leaves_no_process(tmp_path):
+    marker = tmp_path / "ran"
+    scripts = {
+        "crasher": f"open({str(marker)!r}, 'a').write('x'); raise SystemExit(3)",
+        "steady": "import signal, sys, time\n"
+                  "signal.signal(signal.SIGTERM, lambda *a: sys.exit(0))\n"
+                  "while True: time.sleep(0.05)",
+    }
+    launcher = _launcher_with_scripts(tmp_path, scripts)
+    launcher.start()
+    try:
+        assert _wait_for(lambda: marker.exists() and len(marker.read_text()) >= 3,
+                         poll=launcher.poll), "crashing service was not restarted"
+        crasher = next(c for c in launcher.children if c.service.name == "crasher")
+        assert crasher.restarts >= 2 and set(crasher.exits) == {3}
+        steady_pid = launcher.pids()["steady"]
+    finally:
+        code = launcher.stop()
+    assert code == 0
+    with pytest.raises(ProcessLookupError):
+        os.kill(steady_pid, 0)
+    assert (tmp_path / "logs" / "steady.log").exists()
+
+
+def test_a_service_that_ignores_sigterm_is_killed(tmp_path):
+    scripts = {"stubborn": "import signal, time\n"
+                           "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+                           "print('ready', flush=True)\n"
+                           "while True: time.sleep(0.05)"}
+    launcher = _launcher_with_scripts(tmp_path, scripts)
+    launcher.stop_timeout_s = 0.5
+    launcher.start()
+    log = tmp_path / "logs" / "stubborn.log"
+    assert _wait_for(lambda: b"ready" in log.read_bytes())
+    pid = launcher.pids()["stubborn"]
+    assert launcher.stop() == 1  # killed, not a clean exit
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
+
+
+def test_router_is_started_first_when_the_host_has_one():
+    spec = parse_host(HOST)
+    launcher = Launcher(spec, None, Path("/nonexistent"), echo=lambda _l: None)
+    assert launcher.children[0].service.name == ROUTER_SERVICE
+    assert "--listen" in launcher.children[0].argv
