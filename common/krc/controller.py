@@ -53,6 +53,7 @@ class KrcCounters:
     clamped: int = 0
     late: int = 0
     late_total: int = 0
+    consecutive_late: int = 0
     rejected_ipoc: int = 0
     rejected_late: int = 0
     rejected_value: int = 0
@@ -146,6 +147,7 @@ class KrcController:
         if self._pending is not None:
             applied = self._pending
             self._rsol = add_correction(self._rsol, applied)
+            self._counters.consecutive_late = 0
         elif self._active and self._status == RUNNING:
             late = True
             self._count_late()
@@ -162,7 +164,7 @@ class KrcController:
         """
         if self._status == STOPPED:
             self._status, self._stop_reason, self._active = RUNNING, "", False
-            self._counters.late = 0
+            self._counters.late = self._counters.consecutive_late = 0
 
     def start_motion(self) -> None:
         """Enter sensor-guided motion now (RSI_MOVECORR): missing corrections count as late."""
@@ -187,8 +189,9 @@ class KrcController:
     def state(self, rist_mm_deg: np.ndarray | None = None) -> RobotStateData:
         """A snapshot; without ``rist_mm_deg`` the noise-free actual pose is reported."""
         rist = self._arm.ist_mm_deg if rist_mm_deg is None else rist_mm_deg
+        start_s = math.nan if self._cycle_start_s is None else self._cycle_start_s
         return RobotStateData(
-            ipoc=self._ipoc, start_s=math.nan if self._cycle_start_s is None else self._cycle_start_s,
+            ipoc=self._ipoc, start_s=start_s,
             rist_mm_deg=tuple(float(v) for v in rist),
             rsol_mm_deg=tuple(float(v) for v in self._rsol), delay=self._counters.late,
             status=self._status, stop_reason=self._stop_reason, active=self._active,
@@ -234,6 +237,7 @@ class KrcController:
     def _count_late(self) -> None:
         self._count("late")
         self._count("late_total")
+        self._count("consecutive_late")
         if self._counters.late > self.config.max_late:
             self.stop(f"RSI stopped: {self._counters.late} late corrections "
                       f"(limit {self.config.max_late})")
