@@ -17,6 +17,7 @@ Pure module: no I/O, no clocks (``t_ns`` comes from the publisher).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import numbers
@@ -268,6 +269,9 @@ def _unpack(data: bytes, max_bytes: int) -> dict[str, Any]:
     return obj
 
 
+_STAMP = Int()
+
+
 def _specs(cls: type) -> tuple[tuple[str, Spec], ...]:
     """``(name, spec)`` of every field of a message class (set once by :func:`message_type`)."""
     return cls.__dict__["_FIELD_SPECS"]
@@ -306,6 +310,17 @@ class Message:
 
     def _check_consistency(self) -> None:
         """Cross-field rules; subclasses override (raise :class:`MessageError`)."""
+
+    def stamped(self, seq: int, t_ns: int) -> Self:
+        """A copy with ``seq`` and ``t_ns`` set, what a publisher sends.
+
+        Equivalent to ``dataclasses.replace(self, seq=seq, t_ns=t_ns)`` but re-checks only
+        those two fields: the others were validated when ``self`` was built.
+        """
+        out = copy.copy(self)
+        object.__setattr__(out, "seq", _STAMP.check("seq", seq))
+        object.__setattr__(out, "t_ns", _STAMP.check("t_ns", t_ns))
+        return out
 
     # -- wire --------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
