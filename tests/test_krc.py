@@ -185,6 +185,8 @@ def test_explicit_stop_keeps_the_first_reason():
     krc.stop("shutdown: SIGTERM")
     krc.stop("something else")
     assert krc.state().stop_reason == "shutdown: SIGTERM"
+    krc.stop("final", replace=True)
+    assert krc.state().stop_reason == "final"
 
 
 # -- rejected corrections -----------------------------------------------------------------------

@@ -173,9 +173,13 @@ class KrcController:
                              f"({self._stop_reason}); send 'enable' first")
         self._active = True
 
-    def stop(self, reason: str) -> None:
-        """Stop RSI with ``reason`` (kept if already stopped); the pending correction is dropped."""
-        if self._status != STOPPED:
+    def stop(self, reason: str, *, replace: bool = False) -> None:
+        """Stop RSI with ``reason``; the pending correction is dropped.
+
+        If already stopped, the first reason is kept, unless ``replace`` (e.g. a shutdown
+        that reports why the controller is going away).
+        """
+        if self._status != STOPPED or replace:
             self._status, self._stop_reason = STOPPED, reason
         self._active, self._pending = False, None
 

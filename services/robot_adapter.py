@@ -1,0 +1,332 @@
+"""``ibvs robot-adapter``: the KRC-1 external-control emulation on the bus, the cell's clock.
+
+A thin shell around :class:`common.krc.KrcController` (the controller's rules): every IPO cycle
+it publishes ``robot/state`` (PROTOCOL.md), collects the ``robot/correction`` replies that came
+in, and closes the cycle at its deadline. Two modes of time (ARCHITECTURE.md):
+
+* ``realtime``: cycle n starts at ``t0 + n * cycle_s`` on ``time.monotonic`` (drift-free: sleep
+  until just before the start, then spin briefly); replies are judged at ``start + deadline``.
+* ``lockstep``: simulated time ``(ipoc - 1) * cycle_s``; the next cycle starts as soon as the
+  reply for the current ipoc arrived, or, when ``--lockstep-timeout`` of wall-clock time passed
+  without one, the cycle counts as late. Same seed and same replies give the same states.
+
+Commands (a Zenoh get on ``ibvs/<cell>/robot/command`` with a ``Command`` payload):
+``enable`` (re-enable after a stop), ``start`` (sensor-guided motion on), ``stop`` (args
+``reason``), ``status`` (state, counters, timing). SIGINT/SIGTERM publish a last ``stopped``
+state with ``stop_reason = "shutdown: SIGTERM"`` (or SIGINT), close the session, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import threading
+import time
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from common.bus import Bus
+from common.errors import ConfigError, UserError
+from common.krc import KrcConfig, KrcController, RobotStateData, next_cycle
+from common.messages import Command, Reply, RobotCorrection, RobotState
+from services._common import (
+    add_bus_arguments,
+    bus_config_from_args,
+    install_signal_handlers,
+    setup_logging,
+)
+
+log = logging.getLogger("robot-adapter")
+SERVICE = "robot-adapter"
+COMMAND_KEY = "robot/command"
+MODES = ("realtime", "lockstep")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The adapter's flags plus the shared bus flags."""
+    add_bus_arguments(parser)
+    group = parser.add_argument_group("robot-adapter")
+    group.add_argument("--mode", choices=MODES, default="realtime",
+                       help="realtime: 12 ms on the wall clock; lockstep: simulated time, the "
+                            "next cycle starts when this one's correction arrived")
+    group.add_argument("--config", metavar="CELL.toml", default=None,
+                       help="cell configuration; its [robot] table sets the controller")
+    group.add_argument("--max-late", type=int, default=None, metavar="N",
+                       help="stop when more than N cycles are late (default 100, as RSI)")
+    group.add_argument("--start-pose", type=float, nargs=6, default=None,
+                       metavar=("X", "Y", "Z", "A", "B", "C"),
+                       help="start pose in mm and deg (default from the config)")
+    group.add_argument("--seed", type=int, default=None, help="seed of the arm's noise")
+    group.add_argument("--lockstep-timeout", type=float, default=2.0, metavar="S",
+                       help="lockstep: wall-clock seconds to wait for a correction before "
+                            "the cycle counts as late (default 2)")
+    group.add_argument("--spin-ms", type=float, default=1.0, metavar="MS",
+                       help="realtime: busy-wait this long before each cycle start, for a "
+                            "low jitter (default 1)")
+
+
+def krc_config_from_args(args: argparse.Namespace) -> KrcConfig:
+    """The controller's config: the ``[robot]`` table of ``--config``, then the flags."""
+    table: dict = {}
+    if args.config:
+        try:
+            table = dict(tomllib.loads(Path(args.config).read_text()).get("robot", {}))
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise UserError(f"cannot read the cell config {args.config!r}: {exc}") from None
+    overrides = {"max_late": args.max_late, "seed": args.seed,
+                 "start_pose_mm_deg": args.start_pose}
+    table.update({k: v for k, v in overrides.items() if v is not None})
+    return KrcConfig.from_mapping(table)
+
+
+class CorrectionInbox:
+    """Thread-safe handoff of replies from the Zenoh thread to the cycle loop.
+
+    Keeps the latest reply per ipoc (a newer one for the same ipoc replaces the older, counted
+    in ``superseded``) and at most ``capacity`` ipocs (the oldest dropped, ``overflow``).
+    """
+
+    def __init__(self, capacity: int = 64) -> None:
+        self._items: dict[int, tuple[tuple[float, ...], float]] = {}
+        self._cv = threading.Condition()
+        self._capacity = capacity
+        self.superseded = 0
+        self.overflow = 0
+
+    def put(self, ipoc: int, rkorr_mm_deg: tuple[float, ...], received_at_s: float) -> None:
+        with self._cv:
+            if ipoc in self._items:
+                self.superseded += 1
+            elif len(self._items) >= self._capacity:
+                del self._items[min(self._items)]
+                self.overflow += 1
+            self._items[ipoc] = (rkorr_mm_deg, received_at_s)
+            self._cv.notify_all()
+
+    def drain(self) -> list[tuple[int, tuple[float, ...], float]]:
+        """Take everything: ``[(ipoc, rkorr_mm_deg, received_at_s)]`` in ipoc order."""
+        with self._cv:
+            items, self._items = self._items, {}
+        return [(ipoc, *items[ipoc]) for ipoc in sorted(items)]
+
+    def wait_for(self, ipoc: int, timeout_s: float, stop: threading.Event) -> bool:
+        """Wait until a reply for ``ipoc`` is in (True), or timeout / ``stop`` (False)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while ipoc not in self._items:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or stop.is_set():
+                    return False
+                self._cv.wait(min(remaining, 0.05))
+            return True
+
+
+class Ring:
+    """The last ``n`` samples of a timing (thread-safe), summarised as percentiles."""
+
+    def __init__(self, n: int = 8192) -> None:
+        self._buf = np.full(n, np.nan)
+        self._i = 0
+        self._lock = threading.Lock()
+
+    def add(self, value: float) -> None:
+        with self._lock:
+            self._buf[self._i % len(self._buf)] = value
+            self._i += 1
+
+    def summary(self) -> dict[str, float]:
+        """``{"n", "p50", "p99", "max"}`` of the samples held (NaN when empty)."""
+        with self._lock:
+            held = self._buf[~np.isnan(self._buf)].copy()
+        if held.size == 0:
+            return {"n": 0, "p50": float("nan"), "p99": float("nan"), "max": float("nan")}
+        p50, p99 = np.percentile(held, [50, 99])
+        return {"n": int(held.size), "p50": float(p50), "p99": float(p99),
+                "max": float(held.max())}
+
+
+class Adapter:
+    """The controller on the bus: publishes states, takes replies and commands.
+
+    Every call into the (not thread-safe) controller holds ``_lock``: the cycle loop on the
+    main thread, and command handlers on Zenoh threads.
+    """
+
+    def __init__(self, bus: Bus, core: KrcController, mode: str,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.bus, self.core, self.mode, self.clock = bus, core, mode, clock
+        self.inbox = CorrectionInbox()
+        self.start_lag_us = Ring()  # actual minus scheduled cycle start (realtime)
+        self.latency_us = Ring()  # correction t_ns -> receipt here (one-way, same host)
+        self.skipped_cycles = 0
+        self._lock = threading.Lock()
+        self._correction_key = bus.key(RobotCorrection.KEY)
+        self._pub = bus.publisher(RobotState, realtime=True)
+        bus.subscribe(RobotCorrection.KEY, RobotCorrection, self._on_correction)
+        bus.queryable(COMMAND_KEY, self._on_command)
+
+    # -- Zenoh threads: tiny ------------------------------------------------------------------
+
+    def _on_correction(self, msg: RobotCorrection, _key: str) -> None:
+        received_at_s = self.clock()
+        self.latency_us.add((time.time_ns() - msg.t_ns) / 1e3)
+        self.inbox.put(msg.ipoc, msg.rkorr, received_at_s)
+
+    def _on_command(self, cmd: Command) -> Reply:
+        with self._lock:
+            try:
+                message = self._do_command(cmd)
+            except ValueError as exc:
+                return Reply(ok=False, message=str(exc), data=self._status_data())
+            return Reply(ok=True, message=message, data=self._status_data())
+
+    def _do_command(self, cmd: Command) -> str:
+        if cmd.command == "enable":
+            self.core.enable()
+            return "enabled: running, delay reset"
+        if cmd.command == "start":
+            self.core.start_motion()
+            return "sensor-guided motion active"
+        if cmd.command == "stop":
+            self.core.stop(str(cmd.args.get("reason", "stopped by command")))
+            return "stopped"
+        if cmd.command == "status":
+            return self.core.state().status
+        raise ValueError(f"unknown command {cmd.command!r}; use enable, start, stop or status")
+
+    def _status_data(self) -> dict:
+        state = self.core.state()
+        return {"mode": self.mode, "ipoc": state.ipoc, "status": state.status,
+                "stop_reason": state.stop_reason, "active": state.active,
+                "rsol": list(state.rsol_mm_deg), "rist": list(state.rist_mm_deg),
+                "counters": dataclasses.asdict(state.counters),
+                "bus_rejected": self.bus.rejects.get(self._correction_key, 0),
+                "superseded": self.inbox.superseded, "overflow": self.inbox.overflow,
+                "skipped_cycles": self.skipped_cycles,
+                "start_lag_us": self.start_lag_us.summary(),
+                "latency_us": self.latency_us.summary(),
+                "config": dataclasses.asdict(self.core.config)}
+
+    # -- the cycle -----------------------------------------------------------------------------
+
+    def publish(self, state: RobotStateData) -> None:
+        c = state.counters
+        rejected = (c.rejected_ipoc + c.rejected_late + c.rejected_value + self.inbox.overflow
+                    + self.bus.rejects.get(self._correction_key, 0))
+        self._pub.put(RobotState(
+            ipoc=state.ipoc, rist=state.rist_mm_deg, rsol=state.rsol_mm_deg,
+            delay=state.delay, status=state.status, stop_reason=state.stop_reason,
+            mode=self.mode, active=state.active, late=c.consecutive_late, clamped=c.clamped,
+            rejected=rejected))
+
+    def begin(self, start_s: float) -> RobotStateData:
+        """Open a cycle and publish its state."""
+        with self._lock:
+            state = self.core.start_cycle(start_s)
+        self.publish(state)
+        return state
+
+    def finish(self, now_s: float, received_at_s: float | None = None) -> None:
+        """Judge every reply in the inbox (at its receipt time, or ``received_at_s``), close."""
+        with self._lock:
+            for ipoc, rkorr, t_s in self.inbox.drain():
+                self.core.submit_correction(ipoc, rkorr, t_s if received_at_s is None
+                                            else received_at_s)
+            self.core.end_cycle(now_s)
+
+    def shutdown(self, reason: str) -> None:
+        """Stop with ``reason`` (naming an earlier stop's reason too) and publish it as the
+        state of one last cycle."""
+        with self._lock:
+            earlier = self.core.state().stop_reason
+            self.core.stop(f"{reason} (after {earlier})" if earlier else reason, replace=True)
+            start_s = self.core.ipoc * self.core.config.cycle_s
+        if self.mode == "realtime":
+            start_s = self.clock()
+        self.begin(start_s)
+
+
+# -- the loops ----------------------------------------------------------------------------------
+
+def sleep_until(clock: Callable[[], float], target_s: float, spin_s: float) -> None:
+    """Sleep until ``spin_s`` before ``target_s``, then spin (yielding the GIL) until it."""
+    remaining_s = target_s - clock()
+    if remaining_s > spin_s:
+        time.sleep(remaining_s - spin_s)
+    while clock() < target_s:
+        time.sleep(0)
+
+
+def run_realtime(adapter: Adapter, stop: threading.Event, spin_s: float) -> None:
+    """Cycle n starts at ``t0 + n * cycle_s``; its replies are judged at the deadline.
+
+    A cycle that would start more than half a deadline late is skipped (counted in
+    ``skipped_cycles``): the servo would not have the time to answer it.
+    """
+    cfg = adapter.core.config
+    t0_s = adapter.clock() + cfg.cycle_s
+    n = 0
+    while not stop.is_set():
+        start_s = t0_s + n * cfg.cycle_s
+        sleep_until(adapter.clock, start_s, spin_s)
+        adapter.start_lag_us.add((adapter.clock() - start_s) * 1e6)
+        adapter.begin(start_s)
+        deadline_s = start_s + cfg.deadline_s
+        sleep_until(adapter.clock, deadline_s, 0.0)
+        adapter.finish(max(adapter.clock(), deadline_s))
+        n, skipped = next_cycle(t0_s, cfg.cycle_s, n, adapter.clock(), cfg.deadline_s / 2)
+        adapter.skipped_cycles += skipped
+
+
+def run_lockstep(adapter: Adapter, stop: threading.Event, timeout_s: float) -> None:
+    """Simulated time: cycle k starts at ``(k - 1) * cycle_s`` and ends when its reply came
+    (received at the start, on time) or after ``timeout_s`` of wall clock (late)."""
+    cycle_s = adapter.core.config.cycle_s
+    while not stop.is_set():
+        start_s = adapter.core.ipoc * cycle_s
+        state = adapter.begin(start_s)
+        arrived = adapter.inbox.wait_for(state.ipoc, timeout_s, stop)
+        adapter.finish(start_s + cycle_s,
+                       received_at_s=start_s if arrived else start_s + cycle_s)
+
+
+def _install_stop_handlers() -> tuple[threading.Event, list[str]]:
+    """The shared SIGINT/SIGTERM handlers, plus the name of the signal that came."""
+    stop = install_signal_handlers()
+    names: list[str] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        inner = signal.getsignal(sig)
+
+        def handler(signum: int, frame: object, inner: Callable = inner) -> None:
+            names.append(signal.Signals(signum).name)
+            inner(signum, frame)
+
+        signal.signal(sig, handler)
+    return stop, names
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the adapter until SIGINT/SIGTERM; 0 after a clean shutdown."""
+    setup_logging(args.log_level)
+    cfg = krc_config_from_args(args)
+    if not args.lockstep_timeout > 0:
+        raise ConfigError(f"--lockstep-timeout {args.lockstep_timeout}: must be positive")
+    if not 0 <= args.spin_ms < cfg.cycle_s * 1e3:
+        raise ConfigError(f"--spin-ms {args.spin_ms}: must be 0 or more and less than the cycle")
+    stop, signal_names = _install_stop_handlers()
+    with Bus(args.cell, SERVICE, bus_config_from_args(args)) as bus:
+        adapter = Adapter(bus, KrcController(cfg), args.mode)
+        log.info("robot-adapter on cell %s, %s mode, cycle %.0f ms, max late %d",
+                 args.cell, args.mode, cfg.cycle_s * 1e3, cfg.max_late)
+        if args.mode == "realtime":
+            run_realtime(adapter, stop, args.spin_ms / 1e3)
+        else:
+            run_lockstep(adapter, stop, args.lockstep_timeout)
+        adapter.shutdown(f"shutdown: {signal_names[-1] if signal_names else 'stop requested'}")
+        log.info("robot-adapter stopped: %s", adapter.core.state().counters)
+    return 0
