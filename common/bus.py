@@ -117,9 +117,11 @@ class BusConfig:
             overrides = {k: v for k, v in overrides.items() if v}
         else:
             conf = zenoh.Config()
-            overrides = {"mode": self.mode,
-                         "listen/endpoints": self.listen or (DEFAULT_LISTEN,),
-                         "connect/endpoints": self.connect or (DEFAULT_ENDPOINT,),
+            listen = self.listen or (DEFAULT_LISTEN,)
+            # connecting to our own listener only makes Zenoh log CONNECTION_TO_SELF errors
+            connect = tuple(e for e in self.connect or (DEFAULT_ENDPOINT,) if e not in listen)
+            overrides = {"mode": self.mode, "listen/endpoints": listen,
+                         "connect/endpoints": connect,
                          "scouting/multicast/enabled": self.multicast,
                          "scouting/gossip/enabled": True}
         for key, value in overrides.items():
@@ -198,12 +200,14 @@ class TypedPublisher:
 class Bus:
     """One service's view of the cell: a session, its liveliness token, and typed endpoints.
 
-    ``Bus(cell, service, cfg)`` opens the session and declares ``ibvs/<cell>/alive/<service>``.
+    ``Bus(cell, service, cfg)`` opens the session and declares ``ibvs/<cell>/alive/<service>``
+    (with ``alive=False``, later by :meth:`declare_alive`).
     ``rejects`` counts dropped (undecodable or invalid) payloads per full key;
     ``callback_errors`` counts exceptions raised by user callbacks per full key.
     """
 
-    def __init__(self, cell: str, service: str, cfg: BusConfig | None = None) -> None:
+    def __init__(self, cell: str, service: str, cfg: BusConfig | None = None, *,
+                 alive: bool = True) -> None:
         self.cell, self.service = check_name("cell", cell), check_name("service", service)
         self.prefix = f"{PREFIX}/{cell}"
         self.rejects: collections.Counter[str] = collections.Counter()
@@ -218,7 +222,16 @@ class Bus:
         liveliness = self.session.liveliness()
         self._entities.append(liveliness.declare_subscriber(
             self.key("alive/*"), self._on_alive, history=True))
-        self._token = liveliness.declare_token(self.key(f"alive/{service}"))
+        self._token: zenoh.LivelinessToken | None = None
+        if alive:
+            self.declare_alive()
+
+    def declare_alive(self) -> None:
+        """Declare ``ibvs/<cell>/alive/<service>`` (done by the constructor unless
+        ``alive=False``: a service that must be wired before it is seen calls it itself)."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(
+                self.key(f"alive/{self.service}"))
 
     # -- keys and lifecycle ------------------------------------------------------------------
     def key(self, suffix: str) -> str:
@@ -249,7 +262,8 @@ class Bus:
             except zenoh.ZError as exc:  # already gone with its session: nothing to do
                 log.debug("undeclare failed: %s", exc)
         self._entities.clear()
-        self._token.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
         self.session.close()
 
     # -- publish / subscribe -----------------------------------------------------------------

@@ -1,0 +1,380 @@
+"""``ibvs record``: write every message of the cell, as received, to MCAP.
+
+Each Zenoh sample on ``ibvs/<cell>/**`` becomes one MCAP message: channel topic = the key,
+data = the exact wire bytes (message encoding ``msgpack``, one ``jsonschema`` schema per
+message type from :meth:`common.messages.Message.json_schema`), log time = receive time (ns),
+publish time = the message's ``t_ns``, sequence = its ``seq`` (MCAP holds 32 bits: seq mod
+2**32). A payload that is not a msgpack map with an integer ``seq`` is still recorded on its
+topic, on a schema-less ``application/octet-stream`` channel, and counted.
+
+Nothing is dropped silently: the Zenoh callback only enqueues into an unbounded queue and a
+writer thread writes; sequence gaps (messages the recorder never saw) are counted per key and
+stored, with per-key counts, in an MCAP metadata record ``ibvs.recorder`` when a file is
+finished. The writer flushes at least every second, so a killed recorder loses at most the
+last second; the file is written as ``NAME.mcap.tmp`` and renamed to ``NAME.mcap`` when
+finished. Gap counting assumes one publisher per key (as in the protocol).
+
+:func:`read_recording` reads a finished or an unfinished (``.tmp``) file back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import msgpack
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from common.bus import Bus
+from common.errors import UserError
+from common.messages import message_type_for_key
+from services._common import (
+    add_bus_arguments,
+    bus_config_from_args,
+    install_signal_handlers,
+    setup_logging,
+)
+
+log = logging.getLogger(__name__)
+
+FLUSH_INTERVAL_S = 1.0
+METADATA_NAME = "ibvs.recorder"
+RAW_ENCODING = "application/octet-stream"
+_STOP = object()
+
+
+# ---------------------------------------------------------------------------------------------
+# Sequence bookkeeping (pure).
+
+
+@dataclasses.dataclass
+class KeyStats:
+    """What the recorder saw on one key: messages, missing seqs, restarts, bad payloads."""
+
+    count: int = 0
+    gaps: int = 0
+    """Messages missing between consecutive seqs (sum of ``seq - last - 1`` over jumps)."""
+    gap_events: int = 0
+    restarts: int = 0
+    """Times seq went back (a publisher restarted): not loss, the count starts again."""
+    undecodable: int = 0
+    last_seq: int | None = None
+
+    def update(self, seq: int | None) -> None:
+        """Account one message with sequence number ``seq`` (None: undecodable)."""
+        self.count += 1
+        if seq is None:
+            self.undecodable += 1
+            return
+        if self.last_seq is not None:
+            if seq > self.last_seq + 1:
+                self.gaps += seq - self.last_seq - 1
+                self.gap_events += 1
+            elif seq <= self.last_seq:
+                self.restarts += 1
+        self.last_seq = seq
+
+
+def peek_stamp(data: bytes) -> tuple[int, int] | None:
+    """``(seq, t_ns)`` of a payload if it is a msgpack map with integer ``seq``, else None."""
+    try:
+        obj = msgpack.unpackb(data, raw=False)
+    except Exception:  # garbage of any kind: recorded raw
+        return None
+    if not isinstance(obj, dict):
+        return None
+    seq, t_ns = obj.get("seq"), obj.get("t_ns", 0)
+    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+        return None
+    t_ns = t_ns if isinstance(t_ns, int) and not isinstance(t_ns, bool) and t_ns >= 0 else 0
+    return seq, t_ns
+
+
+# ---------------------------------------------------------------------------------------------
+# One MCAP file.
+
+
+class McapFile:
+    """One recording file: ``path.tmp`` while open, renamed to ``path`` by :meth:`finish`."""
+
+    def __init__(self, path: Path, attachments: tuple[Path, ...] = ()) -> None:
+        self.path, self.tmp_path = path, path.with_name(path.name + ".tmp")
+        self._stream = open(self.tmp_path, "wb")  # noqa: SIM115 (closed in finish)
+        self._writer = Writer(self._stream, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="robust-ibvs recorder")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, bool], int] = {}
+        self.stats: dict[str, KeyStats] = {}
+        self.started_ns = time.time_ns()
+        for attachment in attachments:
+            self._attach(attachment)
+
+    def _attach(self, path: Path) -> None:
+        media = "application/json" if path.suffix == ".json" else "application/toml" \
+            if path.suffix == ".toml" else "application/octet-stream"
+        now = time.time_ns()
+        self._writer.add_attachment(create_time=int(path.stat().st_mtime_ns), log_time=now,
+                                    name=path.name, media_type=media, data=path.read_bytes())
+
+    def _channel(self, topic: str, decodable: bool) -> int:
+        found = self._channels.get((topic, decodable))
+        if found is not None:
+            return found
+        msg_type = message_type_for_key(topic.split("/", 2)[-1]) if decodable else None
+        schema_id = 0
+        if msg_type is not None:
+            schema_id = self._schemas.get(msg_type.__name__, 0)
+            if not schema_id:
+                data = json.dumps(msg_type.json_schema()).encode()
+                schema_id = self._writer.register_schema(msg_type.__name__, "jsonschema", data)
+                self._schemas[msg_type.__name__] = schema_id
+        encoding = "msgpack" if decodable else RAW_ENCODING
+        channel_id = self._writer.register_channel(topic, encoding, schema_id)
+        self._channels[(topic, decodable)] = channel_id
+        return channel_id
+
+    def write(self, topic: str, log_time_ns: int, data: bytes, seq_of: KeyStats) -> None:
+        """Write one message; ``seq_of`` is the key's running stats (across files)."""
+        stamp = peek_stamp(data)
+        seq, t_ns = stamp if stamp is not None else (None, 0)
+        seq_of.update(seq)
+        self.stats.setdefault(topic, KeyStats()).update(seq)
+        self._writer.add_message(self._channel(topic, stamp is not None), log_time=log_time_ns,
+                                 data=data, publish_time=t_ns,
+                                 sequence=(seq or 0) & 0xFFFFFFFF)
+
+    def flush(self) -> None:
+        self._writer.flush()
+
+    def size_bytes(self) -> int:
+        return self._stream.tell()
+
+    def finish(self, gaps_total: dict[str, KeyStats], extra: dict[str, str]) -> Path:
+        """Store the ``ibvs.recorder`` metadata, finish, close and rename; the final path."""
+        per_key = {k: dataclasses.asdict(s) for k, s in sorted(self.stats.items())}
+        meta = {"counts": json.dumps({k: s.count for k, s in self.stats.items()}),
+                "gaps": json.dumps({k: s.gaps for k, s in self.stats.items()}),
+                "undecodable": json.dumps({k: s.undecodable for k, s in self.stats.items()}),
+                "per_key": json.dumps(per_key),
+                "gaps_since_start": json.dumps({k: s.gaps for k, s in gaps_total.items()}),
+                "started_ns": str(self.started_ns), "finished_ns": str(time.time_ns()),
+                **extra}
+        self._writer.add_metadata(METADATA_NAME, meta)
+        self._writer.finish()
+        self._stream.close()
+        os.replace(self.tmp_path, self.path)
+        return self.path
+
+
+# ---------------------------------------------------------------------------------------------
+# The recorder: queue + writer thread + rotation.
+
+
+@dataclasses.dataclass(frozen=True)
+class RecorderConfig:
+    """Where and how to record. ``output`` is the first file's path; rotation adds ``-NNN``."""
+
+    output: Path
+    rotate_bytes: int | None = None
+    rotate_s: float | None = None
+    attachments: tuple[Path, ...] = ()
+    flush_s: float = FLUSH_INTERVAL_S
+    cell: str = "cell1"
+
+    def path_for(self, index: int) -> Path:
+        if self.rotate_bytes is None and self.rotate_s is None:
+            return self.output
+        stem = self.output.name.removesuffix(".mcap")
+        return self.output.with_name(f"{stem}-{index:03d}.mcap")
+
+
+class Recorder:
+    """Receives raw samples (:meth:`enqueue`, from the Zenoh thread) and writes them.
+
+    ``start()`` starts the writer thread; ``stop()`` drains the queue, finishes the file and
+    returns the list of finished paths.
+    """
+
+    def __init__(self, cfg: RecorderConfig) -> None:
+        self.cfg = cfg
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self.totals: dict[str, KeyStats] = {}
+        self.finished: list[Path] = []
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._error: BaseException | None = None
+
+    def enqueue(self, sample: Any) -> None:
+        """The Zenoh callback: stamp the receive time and enqueue; nothing else."""
+        self._queue.put((str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 30.0) -> list[Path]:
+        self._queue.put(_STOP)
+        self._thread.join(timeout_s)
+        if self._error is not None:
+            raise UserError(f"the recorder's writer failed: {self._error}")
+        return self.finished
+
+    def _open(self) -> McapFile:
+        path = self.cfg.path_for(len(self.finished))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return McapFile(path, self.cfg.attachments)
+
+    def _finish(self, f: McapFile) -> None:
+        extra = {"cell": self.cfg.cell, "file_index": str(len(self.finished))}
+        self.finished.append(f.finish(self.totals, extra))
+        log.info("finished %s", f.path)
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as exc:  # reported by stop(); the thread must not die silently
+            self._error = exc
+            log.exception("writer thread failed")
+
+    def _loop(self) -> None:
+        f = self._open()
+        opened = last_flush = time.monotonic()
+        while True:
+            timeout = max(0.0, last_flush + self.cfg.flush_s - time.monotonic())
+            try:
+                item = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                break
+            if item is not None:
+                key, t_ns, data = item
+                f.write(key, t_ns, data, self.totals.setdefault(key, KeyStats()))
+            now = time.monotonic()
+            if now - last_flush >= self.cfg.flush_s:
+                f.flush()
+                last_flush = now
+                if self._should_rotate(f, now - opened):
+                    self._finish(f)
+                    f, opened = self._open(), now
+        self._finish(f)
+
+    def _should_rotate(self, f: McapFile, age_s: float) -> bool:
+        too_big = self.cfg.rotate_bytes is not None and f.size_bytes() >= self.cfg.rotate_bytes
+        too_old = self.cfg.rotate_s is not None and age_s >= self.cfg.rotate_s
+        return too_big or too_old
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading back.
+
+
+class RecordedMessage(NamedTuple):
+    topic: str
+    log_time: int
+    publish_time: int
+    sequence: int
+    data: bytes
+
+
+def iter_recording(path: str | Path) -> Iterator[RecordedMessage]:
+    """Every message of a recording in file order, finished or not.
+
+    Uses ``StreamReader``, which needs no footer: on an unfinished (killed) ``.tmp`` file it
+    yields every complete record up to the last flush and stops at the truncated tail.
+    """
+    channels: dict[int, Channel] = {}
+    with open(path, "rb") as stream:
+        try:
+            for record in StreamReader(stream).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    yield RecordedMessage(channels[record.channel_id].topic, record.log_time,
+                                          record.publish_time, record.sequence, record.data)
+        except (McapError, EOFError, ValueError) as exc:
+            log.info("%s ends in an incomplete record (%s): read up to it", path, exc)
+
+
+def read_recording(path: str | Path) -> list[RecordedMessage]:
+    """All messages of a recording as ``(topic, log_time, publish_time, sequence, data)``."""
+    return list(iter_recording(path))
+
+
+# ---------------------------------------------------------------------------------------------
+# The command.
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    out = parser.add_mutually_exclusive_group()
+    out.add_argument("-o", "--output", metavar="PATH", help="the MCAP file to write")
+    out.add_argument("--dir", default="recordings", metavar="DIR",
+                     help="write DIR/<cell>-<date>-<time>.mcap (default recordings/)")
+    parser.add_argument("--rotate-mb", type=float, metavar="N",
+                        help="start a new file after about N MiB")
+    parser.add_argument("--rotate-s", type=float, metavar="S",
+                        help="start a new file every S seconds")
+    parser.add_argument("--attach-config", metavar="FILE", help="attach the cell config file")
+    parser.add_argument("--attach-model", metavar="FILE", help="attach the Jacobian model file")
+    parser.add_argument("--name", default="recorder",
+                        help="service name of the liveliness token (default recorder)")
+    add_bus_arguments(parser)
+
+
+def config_from_args(args: argparse.Namespace) -> RecorderConfig:
+    """The :class:`RecorderConfig` of the command line; bad values raise UserError."""
+    if args.output:
+        output = Path(args.output)
+        output = output if output.suffix == ".mcap" else output.with_name(output.name + ".mcap")
+    else:
+        output = Path(args.dir) / f"{args.cell}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+    for flag, value in (("--rotate-mb", args.rotate_mb), ("--rotate-s", args.rotate_s)):
+        if value is not None and value <= 0:
+            raise UserError(f"{flag} must be > 0, got {value}")
+    attachments = tuple(Path(p) for p in (args.attach_config, args.attach_model) if p)
+    for p in attachments:
+        if not p.is_file():
+            raise UserError(f"cannot attach {str(p)!r}: no such file")
+    rotate_bytes = int(args.rotate_mb * 2**20) if args.rotate_mb else None
+    return RecorderConfig(output=output, rotate_bytes=rotate_bytes, rotate_s=args.rotate_s,
+                          attachments=attachments, cell=args.cell)
+
+
+def _report(recorder: Recorder) -> None:
+    for path in recorder.finished:
+        print(f"wrote {path}")
+    total = sum(s.count for s in recorder.totals.values())
+    gaps = sum(s.gaps for s in recorder.totals.values())
+    bad = sum(s.undecodable for s in recorder.totals.values())
+    print(f"recorded {total} messages on {len(recorder.totals)} keys; "
+          f"sequence gaps {gaps}, undecodable {bad}")
+    for key, s in sorted(recorder.totals.items()):
+        print(f"  {key}: {s.count} messages, {s.gaps} missing, {s.undecodable} undecodable")
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(args.log_level)
+    cfg = config_from_args(args)
+    stop = install_signal_handlers()
+    recorder = Recorder(cfg)
+    recorder.start()
+    try:
+        with Bus(args.cell, args.name, bus_config_from_args(args), alive=False) as bus:
+            bus.subscribe_raw("**", recorder.enqueue)
+            bus.declare_alive()  # ready only once the subscriber is declared
+            log.info("recording ibvs/%s/** to %s", args.cell, cfg.path_for(0))
+            stop.wait()
+    finally:
+        recorder.stop()
+    _report(recorder)
+    return 0
