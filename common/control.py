@@ -1,0 +1,443 @@
+"""The servo law: from the eight corner coordinates to one pose correction per robot cycle.
+
+The paper (section 2, eq. 4-7) estimates the pose error from the feature error with the
+trained Jacobian, ``dx_est = J+ (f - f_d)`` (J = df/dx, px/mm and px/rad; dx in mm and rad),
+and drives it to zero with a PID (section 4). This module goes beyond the paper, which made
+only training robust:
+
+* **Lag compensation** (Smith predictor). The features show the arm where it *is* (RIst);
+  RSol already holds the corrections still in flight (transport delay + the arm's lag). The
+  error that will remain once the arm has caught up, if nothing more is sent, is
+  ``e_pred = dx_est + (RSol - RIst)``; the PID acts on ``e_pred``, so a lagging arm is not
+  pushed twice for the same error.
+* **Spark rejection.** Each feature is predicted from its last accepted value and the arm's
+  measured motion since, ``f_pred = f_ref + J (RIst - RIst_ref)``; a feature further than
+  ``gate_px`` from its prediction is left out this cycle. The remaining rows are solved with
+  a Geman-McClure weighted least squares (eq. 15, 19) from the best leave-one-out start, so a
+  single wrong coordinate the gate missed gets a weight near zero.
+* **Camera loss.** With features missing or rejected, the servo continues on the remaining
+  rows only when that sub-Jacobian is still well conditioned (column-scaled condition number
+  <= ``cond_limit``); otherwise it holds (zero correction, mode ``"hold"``, a reason).
+
+The correction is never NaN and is clamped per axis to ``max_step_mm`` / ``max_step_deg``
+(the controller's per-cycle limit, KRC_INTERFACE.md). Pure: IPOC and robot state passed in.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any, Protocol
+
+import numpy as np
+
+from common.errors import ConfigError
+from common.pose import mm_deg_to_mm_rad, mm_rad_to_mm_deg, pose_difference_mm_rad
+
+N_FEATURES = 8
+N_DOFS = 6
+
+
+class LinearModel(Protocol):
+    """What the servo needs of a trained Jacobian model (common.jacobian.JacobianModel)."""
+
+    J: np.ndarray
+    """(8, 6) df/dx: px/mm for x, y, z; px/rad for a, b, c."""
+    f_d: np.ndarray
+    """(8,) the nominal features, px."""
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """Gains and limits of :class:`ServoController` (cell TOML table ``[servo]``).
+
+    * ``kp``, ``ki``, ``kd``: PID gains per DOF (x, y, z, a, b, c), dimensionless: the
+      correction is ``-(kp e + ki sum(e) + kd (e - e_prev))`` with e the predicted error.
+      ``kp = 1`` is deadbeat on the commanded pose.
+    * ``max_step_mm`` / ``max_step_deg``: per-axis clamp of one cycle's correction.
+    * ``cond_limit``: largest column-scaled condition number of the rows in use.
+    * ``gate_px``: largest distance of a feature from its motion prediction, px.
+    * ``gate_max_consecutive``: after this many rejections in a row the feature is trusted
+      again (its prediction is stale: the scene moved, or the model is off).
+    * ``gm_sigma_px2``: Geman-McClure scale of the per-cycle robust solve, px^2.
+    * ``min_weight``: a row whose GM weight falls below this is counted as rejected.
+    * ``integral_limit_mm`` / ``integral_limit_rad``: anti-windup bound of sum(e).
+    * ``converged_mm`` / ``converged_rad``: |e_pred| per DOF below which a cycle counts as
+      converged; ``converged_cycles`` of them in a row set ``ServoOutput.converged``.
+    * ``lag_compensation``: act on ``dx_est + (RSol - RIst)`` (True) or on ``dx_est`` alone,
+      the paper's plain loop (False; for comparison: a lagging arm then overshoots).
+    """
+
+    kp: tuple[float, ...] = (1.0,) * N_DOFS
+    ki: tuple[float, ...] = (0.0,) * N_DOFS
+    kd: tuple[float, ...] = (0.0,) * N_DOFS
+    max_step_mm: float = 3.9
+    max_step_deg: float = 0.29
+    cond_limit: float = 50.0
+    gate_px: float = 3.0
+    gate_max_consecutive: int = 25
+    gm_sigma_px2: float = 1.0
+    min_weight: float = 0.5
+    integral_limit_mm: float = 5.0
+    integral_limit_rad: float = 0.005
+    converged_mm: float = 0.1
+    converged_rad: float = 0.0002
+    converged_cycles: int = 50
+    lag_compensation: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "ki", "kd"):
+            gains = getattr(self, name)
+            arr = np.asarray(gains, dtype=float) if _is_numeric_seq(gains) else None
+            if arr is None or arr.shape != (N_DOFS,) or not np.isfinite(arr).all():
+                raise ConfigError(f"servo.{name} = {gains!r}: must be 6 finite numbers, one "
+                                  "per DOF (x, y, z, a, b, c)")
+            if (arr < 0).any():
+                raise ConfigError(f"servo.{name} = {gains!r}: gains must be >= 0")
+            object.__setattr__(self, name, tuple(float(g) for g in arr))
+        if not isinstance(self.lag_compensation, bool):
+            raise ConfigError(f"servo.lag_compensation = {self.lag_compensation!r}: must be "
+                              "true or false")
+        for name, rule in _SCALAR_RULES.items():
+            _check_scalar(name, getattr(self, name), rule)
+        if any(not 0.0 < k < 2.0 for k in self.kp):
+            raise ConfigError(f"servo.kp = {self.kp}: each must be in (0, 2) for the "
+                              "lag-compensated loop to be stable (1 = deadbeat)")
+
+    @classmethod
+    def from_mapping(cls, table: Mapping[str, Any], prefix: str = "servo") -> ServoConfig:
+        """Build from a mapping (the ``[servo]`` table); missing keys take the defaults.
+
+        A scalar gain applies to all six DOFs. Raises ConfigError naming the key."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(table) - known)
+        if unknown:
+            raise ConfigError(f"{prefix}.{unknown[0]}: unknown key; known keys are "
+                              f"{', '.join(sorted(known))}")
+        values = dict(table)
+        for name in ("kp", "ki", "kd"):
+            if isinstance(values.get(name), int | float) and not isinstance(values[name], bool):
+                values[name] = (float(values[name]),) * N_DOFS
+        try:
+            return cls(**values)
+        except ConfigError as exc:
+            raise ConfigError(str(exc).replace("servo.", f"{prefix}.", 1)) from None
+
+    @property
+    def max_step_mm_rad(self) -> np.ndarray:
+        """The per-axis clamp as a (6,) vector in mm and rad."""
+        return mm_deg_to_mm_rad([self.max_step_mm] * 3 + [self.max_step_deg] * 3)
+
+    @property
+    def converged_mm_rad(self) -> np.ndarray:
+        """The convergence tolerance as a (6,) vector in mm and rad."""
+        return np.array([self.converged_mm] * 3 + [self.converged_rad] * 3)
+
+
+def _is_numeric_seq(v: Any) -> bool:
+    return (hasattr(v, "__len__") and not isinstance(v, str | bytes)
+            and all(isinstance(g, int | float) and not isinstance(g, bool) for g in v))
+
+
+# name -> (kind, lower bound exclusive?, lower bound): the scalar constraints as data.
+_SCALAR_RULES: dict[str, tuple[str, bool, float]] = {
+    "max_step_mm": ("float", True, 0.0), "max_step_deg": ("float", True, 0.0),
+    "cond_limit": ("float", False, 1.0), "gate_px": ("float", True, 0.0),
+    "gate_max_consecutive": ("int", False, 1), "gm_sigma_px2": ("float", True, 0.0),
+    "min_weight": ("float", True, 0.0), "integral_limit_mm": ("float", False, 0.0),
+    "integral_limit_rad": ("float", False, 0.0), "converged_mm": ("float", True, 0.0),
+    "converged_rad": ("float", True, 0.0), "converged_cycles": ("int", False, 1),
+}
+
+
+def _check_scalar(name: str, value: Any, rule: tuple[str, bool, float]) -> None:
+    kind, strict, low = rule
+    numeric = isinstance(value, int | float) and not isinstance(value, bool)
+    if not numeric or (kind == "int" and not isinstance(value, int)):
+        what = "an integer" if kind == "int" else "a number"
+        raise ConfigError(f"servo.{name} = {value!r}: must be {what}")
+    if not np.isfinite(value) or value < low or (strict and value == low):
+        raise ConfigError(f"servo.{name} = {value!r}: must be {'>' if strict else '>='} {low}")
+
+
+def scaled_condition_number(J_rows: np.ndarray, column_scale: np.ndarray) -> float:
+    """Condition number ``s_max / s_min`` of ``J_rows @ diag(1 / column_scale)``.
+
+    J mixes px/mm and px/rad columns, so its raw condition number depends on the units;
+    scaling every column by the full Jacobian's column norm makes the number compare how
+    well the rows in use still pin down each DOF. ``inf`` with fewer rows than DOFs.
+    """
+    if J_rows.shape[0] < J_rows.shape[1]:
+        return float("inf")
+    s = np.linalg.svd(J_rows / column_scale, compute_uv=False)
+    return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
+
+
+def gm_weights(residual_px: np.ndarray, sigma_px2: float) -> np.ndarray:
+    """Geman-McClure weights ``z = sigma^2 / (g^2 + sigma)^2`` in (0, 1] (paper eq. 19)."""
+    return sigma_px2**2 / (residual_px**2 + sigma_px2) ** 2
+
+
+def _gm_cost(J: np.ndarray, e_px: np.ndarray, dx: np.ndarray, sigma_px2: float) -> float:
+    g2 = (e_px - J @ dx) ** 2
+    return float(np.sum(g2 / (g2 + sigma_px2)))
+
+
+def _robust_start(J: np.ndarray, e_px: np.ndarray, sigma_px2: float) -> np.ndarray:
+    """Least squares, or the leave-one-row-out LS solution with the lowest GM cost.
+
+    With r rows and 6 unknowns there are r - 6 redundant rows; leaving each row out in turn
+    (when r >= 7) finds the one wrong coordinate a plain LS start would spread over all."""
+    candidates = [np.linalg.lstsq(J, e_px, rcond=None)[0]]
+    if J.shape[0] > J.shape[1]:
+        for i in range(J.shape[0]):
+            keep = np.arange(J.shape[0]) != i
+            candidates.append(np.linalg.lstsq(J[keep], e_px[keep], rcond=None)[0])
+    costs = [_gm_cost(J, e_px, dx, sigma_px2) for dx in candidates]
+    return candidates[int(np.argmin(costs))]
+
+
+def robust_solve(J: np.ndarray, e_px: np.ndarray, sigma_px2: float,
+                 iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Geman-McClure IRLS for ``J dx = e``: returns ``(dx, weights)``.
+
+    Minimises ``sum rho(e_i - J_i dx)``, ``rho(g) = g^2 / (g^2 + sigma)`` (eq. 15), by
+    alternating weighted least squares and the weights of eq. 19, from :func:`_robust_start`.
+    J (r, 6), e (r,) px; dx (6,) in J's column units (mm, rad); weights (r,).
+    """
+    dx = _robust_start(J, e_px, sigma_px2)
+    w = gm_weights(e_px - J @ dx, sigma_px2)
+    for _ in range(iterations):
+        sw = np.sqrt(w)
+        new = np.linalg.lstsq(J * sw[:, None], e_px * sw, rcond=None)[0]
+        done = np.allclose(new, dx, rtol=0.0, atol=1e-12)
+        dx, w = new, gm_weights(e_px - J @ new, sigma_px2)
+        if done:
+            break
+    return dx, w
+
+
+def clamp_step_mm_deg(u_mm_rad: np.ndarray, max_step_mm_rad: np.ndarray) -> np.ndarray:
+    """Per-axis clamp of a correction (mm, rad) returned in mm and deg; NaN becomes 0."""
+    u = np.nan_to_num(np.asarray(u_mm_rad, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
+    return mm_rad_to_mm_deg(np.clip(u, -max_step_mm_rad, max_step_mm_rad))
+
+
+@dataclass(frozen=True)
+class ServoOutput:
+    """One cycle of the servo.
+
+    * ``rkorr_mm_deg`` (6,): the relative correction to send, mm and deg, never NaN.
+    * ``mode``: ``"servo"`` or ``"hold"`` (zero correction; ``reason`` says why).
+    * ``residual_px``: ``|f - f_d|`` over the valid features (NaN without any), px.
+    * ``dx_est_mm_rad`` (6,): ``J+ (f - f_d)`` on the rows used (NaN when holding).
+    * ``e_pred_mm_rad`` (6,): the lag-compensated error the PID acted on (NaN when holding).
+    * ``used_features`` (8,) bool; ``rejected_features``: valid features left out this cycle
+      (motion gate or GM weight); ``clamped``: the step limit cut the correction;
+      ``converged``: ``converged_cycles`` cycles in a row within tolerance.
+    """
+
+    ipoc: int
+    rkorr_mm_deg: np.ndarray
+    mode: str
+    residual_px: float
+    dx_est_mm_rad: np.ndarray
+    e_pred_mm_rad: np.ndarray
+    used_features: np.ndarray
+    rejected_features: int
+    reason: str = ""
+    clamped: bool = False
+    converged: bool = False
+
+
+@dataclass
+class ServoCounters:
+    """Totals since the controller was made, for ``servo/status``."""
+
+    cycles: int = 0
+    holds: int = 0
+    rejected_features: int = 0
+    clamped: int = 0
+
+
+@dataclass
+class _Gate:
+    """Per-feature reference for the motion-consistency gate (see the module docstring)."""
+
+    f_ref_px: np.ndarray
+    rist_ref_mm_deg: np.ndarray
+    misses: np.ndarray
+
+    @classmethod
+    def empty(cls) -> _Gate:
+        return cls(np.full(N_FEATURES, np.nan), np.zeros((N_FEATURES, N_DOFS)),
+                   np.zeros(N_FEATURES, dtype=int))
+
+    def reject(self, J: np.ndarray, f_px: np.ndarray, valid: np.ndarray,
+               rist_mm_deg: np.ndarray, gate_px: float, max_misses: int) -> np.ndarray:
+        """Mask of valid features off their prediction ``f_ref + J (rist - rist_ref)``.
+
+        When more than one corner is off and the innovations are explained by one rigid
+        pose change ``J d`` (every row within ``gate_px``), the scene itself moved: nothing
+        is rejected. A feature rejected ``max_misses`` cycles in a row is trusted again."""
+        known = np.flatnonzero(valid & np.isfinite(self.f_ref_px))
+        innovation = np.zeros(N_FEATURES)
+        for i in known:
+            moved = pose_difference_mm_rad(rist_mm_deg, self.rist_ref_mm_deg[i])
+            innovation[i] = f_px[i] - (self.f_ref_px[i] + J[i] @ moved)
+        off = (np.abs(innovation) > gate_px) & (self.misses < max_misses)
+        if off.sum() > 2 and known.size > N_DOFS:
+            d = np.linalg.lstsq(J[known], innovation[known], rcond=None)[0]
+            if np.all(np.abs(innovation[known] - J[known] @ d) <= gate_px):
+                return np.zeros(N_FEATURES, dtype=bool)
+        return off
+
+    def update(self, f_px: np.ndarray, accepted: np.ndarray, missed: np.ndarray,
+               rist_mm_deg: np.ndarray) -> None:
+        """Accepted features become the new reference; missed ones count a miss."""
+        self.f_ref_px[accepted] = f_px[accepted]
+        self.rist_ref_mm_deg[accepted] = rist_mm_deg
+        self.misses[accepted] = 0
+        self.misses[missed] += 1
+
+
+def _as_vector(v: Any, n: int, name: str, what: str) -> np.ndarray:
+    arr = np.asarray(v, dtype=float)
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},) ({what}), got {arr.shape}")
+    return arr
+
+
+class ServoController:
+    """Lag-compensated, outlier-tolerant PID on ``dx_est = J+ (f - f_d)`` (module docstring).
+
+    ``model`` needs ``J`` (8, 6) and ``f_d`` (8,); the controller keeps no reference to the
+    caller's arrays. One :meth:`step` per robot cycle, IPOCs increasing.
+    """
+
+    def __init__(self, model: LinearModel, config: ServoConfig | None = None) -> None:
+        J = np.array(model.J, dtype=float)
+        f_d = np.array(model.f_d, dtype=float)
+        if J.shape != (N_FEATURES, N_DOFS) or not np.isfinite(J).all():
+            raise ValueError(f"model.J must be a finite (8, 6) array, got shape {J.shape}")
+        if f_d.shape != (N_FEATURES,):
+            raise ValueError(f"model.f_d must have shape (8,), got {f_d.shape}")
+        self.config = config or ServoConfig()
+        self._J, self._f_d = J, f_d
+        norms = np.linalg.norm(J, axis=0)
+        if (norms == 0).any():
+            raise ValueError(f"model.J has an all-zero column (DOF "
+                             f"{int(np.flatnonzero(norms == 0)[0])}): no feature sees it; "
+                             "retrain that DOF")
+        self._col_scale = norms
+        self.counters = ServoCounters()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the PID state, the gate's references and the convergence count."""
+        self._integral = np.zeros(N_DOFS)
+        self._e_prev: np.ndarray | None = None
+        self._gate = _Gate.empty()
+        self._converged_run = 0
+        self._last_ipoc: int | None = None
+
+    def step(self, ipoc: int, features_px: np.ndarray, rist_mm_deg: np.ndarray,
+             rsol_mm_deg: np.ndarray) -> ServoOutput:
+        """One cycle: features (8,) px with NaN where missing, RIst and RSol (6,) mm/deg.
+
+        ``e_pred = J+ (f - f_d) + (RSol - RIst)`` (mm, rad) on the rows in use, then
+        ``u = -(kp e + ki sum e + kd de)``, clamped per axis, returned in mm and deg.
+        """
+        f = _as_vector(features_px, N_FEATURES, "features_px", "x1, y1, ..., x4, y4 in px")
+        rist = _as_vector(rist_mm_deg, N_DOFS, "rist_mm_deg", "X, Y, Z, A, B, C")
+        rsol = _as_vector(rsol_mm_deg, N_DOFS, "rsol_mm_deg", "X, Y, Z, A, B, C")
+        self._check_ipoc(int(ipoc))
+        self.counters.cycles += 1
+        valid = np.isfinite(f) & np.isfinite(self._f_d)
+        residual = float(np.linalg.norm(f[valid] - self._f_d[valid])) if valid.any() else np.nan
+        if not (np.isfinite(rist).all() and np.isfinite(rsol).all()):
+            return self._hold(ipoc, residual, valid, 0, "robot state (RIst/RSol) not finite")
+        gated = self._gate.reject(self._J, f, valid, rist, self.config.gate_px,
+                                  self.config.gate_max_consecutive)
+        dx, used, reason = self._estimate(f, valid & ~gated)
+        rejected = valid & ~used if reason == "" else gated
+        self._gate.update(f, valid & ~rejected, rejected, rist)
+        self.counters.rejected_features += int(rejected.sum())
+        if reason:
+            return self._hold(ipoc, residual, used, int(rejected.sum()), reason)
+        e_pred = dx + pose_difference_mm_rad(rsol, rist) if self.config.lag_compensation else dx
+        u_mm_rad = self._pid(e_pred)
+        rkorr = clamp_step_mm_deg(u_mm_rad, self.config.max_step_mm_rad)
+        clamped = bool(np.any(np.abs(mm_deg_to_mm_rad(rkorr) - u_mm_rad) > 1e-12))
+        self.counters.clamped += int(clamped)
+        return ServoOutput(int(ipoc), rkorr, "servo", residual, dx, e_pred, used,
+                           int(rejected.sum()), "", clamped, self._count_converged(e_pred))
+
+    def _check_ipoc(self, ipoc: int) -> None:
+        if self._last_ipoc is not None and ipoc <= self._last_ipoc:
+            raise ValueError(f"ipoc {ipoc} is not after the previous step's {self._last_ipoc}: "
+                             "call step once per robot cycle, in order")
+        self._last_ipoc = ipoc
+
+    def _estimate(self, f: np.ndarray, usable: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+        """``(dx_est, rows used, "")`` or ``(nan, rows, reason to hold)``.
+
+        Robust GM solve on the usable rows; rows it weights below ``min_weight`` are
+        dropped and the rest solved by least squares, if they still have <= ``cond_limit``."""
+        reason = self._conditioning_problem(usable)
+        if reason:
+            return np.full(N_DOFS, np.nan), usable, reason
+        rows = np.flatnonzero(usable)
+        e_px = f - self._f_d
+        dx, w = robust_solve(self._J[rows], e_px[rows], self.config.gm_sigma_px2)
+        used = usable.copy()
+        used[rows[w < self.config.min_weight]] = False
+        if used.sum() == usable.sum():
+            return dx, used, ""
+        reason = self._conditioning_problem(used)
+        if reason:
+            return np.full(N_DOFS, np.nan), used, reason
+        return np.linalg.lstsq(self._J[used], e_px[used], rcond=None)[0], used, ""
+
+    def _conditioning_problem(self, used: np.ndarray) -> str:
+        n = int(used.sum())
+        if n < N_DOFS:
+            return (f"only {n} of 8 features usable (none from {_cameras(~used)}); "
+                    f"at least {N_DOFS} needed")
+        cond = scaled_condition_number(self._J[used], self._col_scale)
+        if cond > self.config.cond_limit:
+            return (f"without features of {_cameras(~used)} the Jacobian's scaled condition "
+                    f"number is {cond:.3g} > cond_limit {self.config.cond_limit:g}")
+        return ""
+
+    def _pid(self, e_mm_rad: np.ndarray) -> np.ndarray:
+        """``u = -(kp e + ki I + kd (e - e_prev))``, I the sum of e bounded for anti-windup."""
+        cfg = self.config
+        limit = np.array([cfg.integral_limit_mm] * 3 + [cfg.integral_limit_rad] * 3)
+        self._integral = np.clip(self._integral + e_mm_rad, -limit, limit)
+        de = np.zeros(N_DOFS) if self._e_prev is None else e_mm_rad - self._e_prev
+        self._e_prev = e_mm_rad.copy()
+        kp, ki, kd = (np.asarray(g) for g in (cfg.kp, cfg.ki, cfg.kd))
+        return -(kp * e_mm_rad + ki * self._integral + kd * de)
+
+    def _count_converged(self, e_pred: np.ndarray) -> bool:
+        inside = bool(np.all(np.abs(e_pred) <= self.config.converged_mm_rad))
+        self._converged_run = self._converged_run + 1 if inside else 0
+        return self._converged_run >= self.config.converged_cycles
+
+    def _hold(self, ipoc: int, residual: float, used: np.ndarray, rejected: int,
+              reason: str) -> ServoOutput:
+        self.counters.holds += 1
+        self._e_prev = None
+        self._converged_run = 0
+        nan6 = np.full(N_DOFS, np.nan)
+        return ServoOutput(int(ipoc), np.zeros(N_DOFS), "hold", residual, nan6, nan6.copy(),
+                           used.copy(), rejected, reason)
+
+
+def _cameras(mask_features: np.ndarray) -> str:
+    """'cameras 2, 4' for the cameras with a masked feature, 'no camera' without any."""
+    cams = sorted({int(i) // 2 + 1 for i in np.flatnonzero(mask_features)})
+    if not cams:
+        return "no camera"
+    return ("camera " if len(cams) == 1 else "cameras ") + ", ".join(map(str, cams))

@@ -1,0 +1,315 @@
+"""The servo law on a known linear plant: the emulated KRC arm (delay, lag, noise) whose features
+are exactly ``f = f_d + J dx`` (+ noise), so every behaviour can be checked against the truth."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from common.control import (
+    ServoConfig,
+    ServoController,
+    clamp_step_mm_deg,
+    robust_solve,
+    scaled_condition_number,
+)
+from common.errors import ConfigError
+from common.krc import KrcConfig, KrcController
+from common.pose import add_correction, mm_rad_to_mm_deg, pose_difference_mm_rad
+
+PAPER_ERROR_MM_RAD = np.array([10.0, 5.0, 10.0, 0.01, 0.01, 0.01])
+TOL = np.array([0.1] * 3 + [0.0002] * 3)
+
+
+def _jacobian(seed: int = 1) -> np.ndarray:
+    """A plausible 8x6 Jacobian: a few px/mm, a few thousand px/rad, well conditioned."""
+    rng = np.random.default_rng(seed)
+    return np.hstack([rng.normal(0, 5, (8, 3)), rng.normal(0, 2000, (8, 3))])
+
+
+def _model(J: np.ndarray) -> SimpleNamespace:
+    return SimpleNamespace(J=J, f_d=np.linspace(200.0, 800.0, 8))
+
+
+@dataclass
+class Run:
+    error_mm_rad: np.ndarray  # (n, 6) true pose error at the start of each cycle
+    outputs: list
+
+
+def _run(servo: ServoController, J_true: np.ndarray, n: int, *, krc: KrcConfig | None = None,
+         initial_error: np.ndarray = PAPER_ERROR_MM_RAD, noise_px: float = 0.0,
+         spoil=None, seed: int = 0) -> Run:
+    """Lockstep loop: the arm starts off the desired pose by ``initial_error`` (mm, rad).
+
+    ``spoil(k, f)`` may change the features of cycle k (sparks, lost cameras)."""
+    rng = np.random.default_rng(seed)
+    ctl = KrcController(krc or KrcConfig(seed=seed))
+    desired = add_correction(np.array(ctl.config.start_pose_mm_deg),
+                             -mm_rad_to_mm_deg(initial_error))
+    f_d = servo._f_d
+    errors, outputs = [], []
+    for k in range(n):
+        state = ctl.start_cycle(k * 0.012)
+        dx = pose_difference_mm_rad(ctl.state().rist_mm_deg, desired)  # noise-free actual
+        f = f_d + J_true @ dx + rng.normal(0.0, noise_px, 8)
+        if spoil is not None:
+            f = spoil(k, f.copy())
+        out = servo.step(state.ipoc, f, state.rist_mm_deg, state.rsol_mm_deg)
+        ctl.submit_correction(state.ipoc, out.rkorr_mm_deg, k * 0.012)
+        ctl.end_cycle(k * 0.012 + 0.011)
+        errors.append(dx)
+        outputs.append(out)
+    return Run(np.array(errors), outputs)
+
+
+def _cycles_to_converge(err: np.ndarray, stay: int = 50) -> int | None:
+    inside = np.all(np.abs(err) <= TOL, axis=1)
+    for k in range(len(err) - stay + 1):
+        if inside[k:k + stay].all():
+            return k
+    return None
+
+
+# -- configuration -----------------------------------------------------------------------------
+
+def test_config_from_mapping_spreads_scalar_gain_and_names_bad_keys():
+    cfg = ServoConfig.from_mapping({"kp": 0.8, "ki": [0, 0, 0, 0.1, 0.1, 0.1]})
+    assert cfg.kp == (0.8,) * 6 and cfg.ki[3] == 0.1
+    with pytest.raises(ConfigError, match=r"servo.kpp: unknown key"):
+        ServoConfig.from_mapping({"kpp": 1.0})
+    with pytest.raises(ConfigError, match=r"servo.kp .*\(0, 2\)"):
+        ServoConfig.from_mapping({"kp": 2.5})
+    with pytest.raises(ConfigError, match=r"servo.kd .*6 finite numbers"):
+        ServoConfig.from_mapping({"kd": [1, 2]})
+    with pytest.raises(ConfigError, match=r"cell.servo.max_step_mm"):
+        ServoConfig.from_mapping({"max_step_mm": 0}, prefix="cell.servo")
+    with pytest.raises(ConfigError, match=r"gate_max_consecutive .*integer"):
+        ServoConfig.from_mapping({"gate_max_consecutive": 1.5})
+
+
+def test_bad_inputs_raise_value_errors_that_say_what_to_fix():
+    servo = ServoController(_model(_jacobian()))
+    with pytest.raises(ValueError, match=r"features_px must have shape \(8,\)"):
+        servo.step(1, np.zeros(7), np.zeros(6), np.zeros(6))
+    servo.step(5, np.zeros(8), np.zeros(6), np.zeros(6))
+    with pytest.raises(ValueError, match="ipoc 5 is not after"):
+        servo.step(5, np.zeros(8), np.zeros(6), np.zeros(6))
+    J = _jacobian()
+    J[:, 2] = 0.0
+    with pytest.raises(ValueError, match="all-zero column"):
+        ServoController(_model(J))
+
+
+# -- the law on a known plant ------------------------------------------------------------------
+
+def test_p_gain_gives_geometric_decay_on_an_instant_plant():
+    """No delay, no lag, no noise: e_{k+1} = (1 - kp) e_k exactly, on every DOF."""
+    J = _jacobian()
+    cfg = ServoConfig(kp=(0.5,) * 6, max_step_mm=100.0, max_step_deg=10.0)
+    krc = KrcConfig(transport_delay_cycles=0, lag_tau_s=0.0, noise_mm=0.0, noise_deg=0.0,
+                    max_step_mm=100.0, max_step_deg=10.0)
+    run = _run(ServoController(_model(J), cfg), J, 8, krc=krc)
+    np.testing.assert_allclose(run.error_mm_rad[1:], 0.5 * run.error_mm_rad[:-1], rtol=1e-6,
+                               atol=1e-9)
+
+
+def test_integral_term_adds_the_sum_of_errors():
+    J = _jacobian()
+    cfg = ServoConfig(kp=(0.5,) * 6, ki=(0.1,) * 6, max_step_mm=100.0, max_step_deg=10.0)
+    servo = ServoController(_model(J), cfg)
+    dx = np.array([1.0, 0, 0, 0, 0, 0])
+    f = servo._f_d + J @ dx
+    pose = np.zeros(6)
+    first = servo.step(1, f, pose, pose).rkorr_mm_deg
+    second = servo.step(2, f, pose, pose).rkorr_mm_deg
+    assert first[0] == pytest.approx(-(0.5 + 0.1))
+    assert second[0] == pytest.approx(-(0.5 + 0.2))
+
+
+def test_converges_from_the_papers_error_within_15_cycles_with_the_arms_lag():
+    J = _jacobian()
+    run = _run(ServoController(_model(J)), J, 80, noise_px=0.05)
+    k = _cycles_to_converge(run.error_mm_rad)
+    assert k is not None and k <= 15, k
+    steady = run.error_mm_rad[30:]
+    rms = np.sqrt(np.mean(steady**2, axis=0))
+    assert np.all(rms[:3] <= 0.05) and np.all(rms[3:] <= 0.0001), rms
+    assert all(o.mode == "servo" for o in run.outputs)
+
+
+def test_lag_compensation_prevents_overshoot_that_the_plain_loop_shows():
+    """Same gains, same arm: the Smith-predictor loop never crosses past the tolerance, the
+    paper's plain loop (dx_est only) overshoots because it re-sends corrections in flight."""
+    J = _jacobian()
+    comp = _run(ServoController(_model(J)), J, 60)
+    plain = _run(ServoController(_model(J), ServoConfig(lag_compensation=False)), J, 60)
+    sign = np.sign(PAPER_ERROR_MM_RAD)
+    assert np.all(comp.error_mm_rad * sign >= -TOL)
+    assert np.any(plain.error_mm_rad * sign < -10 * TOL)
+
+
+def test_model_error_still_converges():
+    """A model 15 % off in scale and slightly rotated still converges (the loop is closed)."""
+    J_true = _jacobian()
+    J_model = 1.15 * J_true + 0.05 * _jacobian(seed=7)
+    run = _run(ServoController(_model(J_model)), J_true, 120, noise_px=0.05)
+    assert _cycles_to_converge(run.error_mm_rad) is not None
+
+
+# -- robustness during servoing ----------------------------------------------------------------
+
+@pytest.mark.parametrize("spark_cycle", [6, 40])
+def test_a_spark_on_one_feature_for_one_cycle_does_not_jerk_the_robot(spark_cycle):
+    J = _jacobian()
+
+    def spark(k, f):
+        if k == spark_cycle:
+            f[3] += 20.0
+        return f
+
+    clean = _run(ServoController(_model(J)), J, 60, noise_px=0.05)
+    hit = _run(ServoController(_model(J)), J, 60, noise_px=0.05, spoil=spark)
+    out = hit.outputs[spark_cycle]
+    assert out.rejected_features == 1 and not out.used_features[3]
+    jerk = np.abs(out.rkorr_mm_deg - clean.outputs[spark_cycle].rkorr_mm_deg)
+    assert np.all(jerk[:3] < 0.05) and np.all(jerk[3:] < 0.005), jerk
+    np.testing.assert_allclose(hit.error_mm_rad[-1], clean.error_mm_rad[-1], atol=0.05)
+
+
+def test_a_spark_on_a_whole_corner_is_gated_by_the_motion_prediction():
+    J = _jacobian()
+
+    def spark(k, f):
+        if k == 20:
+            f[4:6] += (15.0, -12.0)
+        return f
+
+    clean = _run(ServoController(_model(J)), J, 30, noise_px=0.05)
+    hit = _run(ServoController(_model(J)), J, 30, noise_px=0.05, spoil=spark)
+    assert hit.outputs[20].rejected_features == 2
+    jerk = np.abs(hit.outputs[20].rkorr_mm_deg - clean.outputs[20].rkorr_mm_deg)
+    assert np.all(jerk[:3] < 0.05), jerk
+
+
+def test_robust_solve_ignores_one_wrong_coordinate_even_without_history():
+    J = _jacobian()
+    dx_true = np.array([2.0, -1.0, 3.0, 0.002, -0.001, 0.003])
+    e = J @ dx_true
+    e[5] += 25.0
+    dx, w = robust_solve(J, e, sigma_px2=1.0)
+    np.testing.assert_allclose(dx, dx_true, rtol=0, atol=1e-4)  # weight ~1e-6, not 0
+    assert w[5] < 1e-3 and np.all(np.delete(w, 5) > 0.99)
+    ls = np.linalg.lstsq(J, e, rcond=None)[0]
+    assert np.abs(ls - dx_true)[0] > 0.01  # plain LS would have been pulled off
+
+
+def test_persistent_false_corner_is_rejected_until_gate_max_consecutive_then_trusted():
+    J = _jacobian()
+    cfg = ServoConfig(gate_max_consecutive=5)
+
+    def lamp(k, f):
+        if k >= 40:
+            f[0:2] += 10.0  # a false corner on camera 1 that stays
+        return f
+
+    run = _run(ServoController(_model(J), cfg), J, 50, spoil=lamp)
+    assert all(not o.used_features[0:2].any() for o in run.outputs[40:45])
+    assert np.all(np.abs(run.error_mm_rad[40:46]) <= TOL)  # not pulled off meanwhile
+    assert run.outputs[45].used_features[0] or run.outputs[45].used_features[1]
+
+
+def test_a_rigid_move_of_the_whole_scene_is_not_mistaken_for_sparks():
+    J = _jacobian()
+    shift = J @ np.array([1.5, -1.0, 0.5, 0.001, 0.0, -0.001])  # the car body moved
+
+    def car_moved(k, f):
+        return f + shift if k >= 30 else f
+
+    run = _run(ServoController(_model(J)), J, 45, noise_px=0.05, spoil=car_moved)
+    assert run.outputs[30].rejected_features == 0 and run.outputs[30].used_features.all()
+
+
+def test_lost_camera_continues_on_the_rest_when_well_conditioned():
+    J = _jacobian()
+
+    def lose_camera_2(k, f):
+        f[2:4] = np.nan
+        return f
+
+    run = _run(ServoController(_model(J)), J, 80, noise_px=0.05, spoil=lose_camera_2)
+    assert all(o.mode == "servo" for o in run.outputs)
+    assert not run.outputs[0].used_features[2:4].any()
+    assert _cycles_to_converge(run.error_mm_rad, stay=30) is not None
+
+
+def test_lost_camera_holds_when_the_rest_cannot_see_a_dof():
+    J = _jacobian()
+    J[:6, 5] *= 1e-4  # only camera 4 really sees rotation c
+    servo = ServoController(_model(J))
+    f = servo._f_d + J @ PAPER_ERROR_MM_RAD
+    f[6:8] = np.nan
+    out = servo.step(1, f, np.zeros(6), np.zeros(6))
+    assert out.mode == "hold" and "camera 4" in out.reason and "condition number" in out.reason
+    np.testing.assert_array_equal(out.rkorr_mm_deg, np.zeros(6))
+    assert servo.counters.holds == 1
+
+
+def test_too_few_features_hold_with_a_reason():
+    servo = ServoController(_model(_jacobian()))
+    f = servo._f_d.copy()
+    f[:4] = np.nan
+    out = servo.step(1, f, np.zeros(6), np.zeros(6))
+    assert out.mode == "hold" and "only 4 of 8" in out.reason
+
+
+# -- output guarantees -------------------------------------------------------------------------
+
+def test_corrections_are_clamped_per_axis():
+    J = _jacobian()
+    cfg = ServoConfig(max_step_mm=2.0, max_step_deg=0.1)
+    servo = ServoController(_model(J), cfg)
+    out = servo.step(1, servo._f_d + J @ (10 * PAPER_ERROR_MM_RAD), np.zeros(6), np.zeros(6))
+    assert out.clamped
+    np.testing.assert_allclose(np.abs(out.rkorr_mm_deg), [2.0] * 3 + [0.1] * 3)
+    np.testing.assert_allclose(clamp_step_mm_deg([np.nan, 5, -5, 1, 0, 0], cfg.max_step_mm_rad),
+                               [0, 2, -2, 0.1, 0, 0])
+
+
+def test_never_nan_whatever_comes_in():
+    rng = np.random.default_rng(3)
+    J = _jacobian()
+    servo = ServoController(_model(J))
+    cfg = servo.config
+    for ipoc in range(1, 300):
+        f = servo._f_d + rng.normal(0, 50, 8)
+        f[rng.random(8) < 0.3] = np.nan
+        f[rng.random(8) < 0.05] = np.inf
+        rist = rng.normal(0, 5, 6)
+        rsol = rist + (np.nan if ipoc % 37 == 0 else rng.normal(0, 1, 6))
+        out = servo.step(ipoc, f, rist, rsol)
+        assert np.isfinite(out.rkorr_mm_deg).all()
+        assert np.all(np.abs(out.rkorr_mm_deg[:3]) <= cfg.max_step_mm)
+        assert np.all(np.abs(out.rkorr_mm_deg[3:]) <= cfg.max_step_deg)
+        assert out.mode in ("servo", "hold")
+
+
+def test_converged_flag_after_converged_cycles_within_tolerance():
+    J = _jacobian()
+    servo = ServoController(_model(J), replace(ServoConfig(), converged_cycles=10))
+    run = _run(servo, J, 40)
+    flags = [o.converged for o in run.outputs]
+    first = flags.index(True)
+    assert 10 <= first < 30 and all(flags[first:])
+
+
+def test_scaled_condition_number_is_unit_free():
+    J = _jacobian()
+    scale = np.linalg.norm(J, axis=0)
+    J_deg = J * np.array([1, 1, 1, np.pi / 180, np.pi / 180, np.pi / 180])  # px/deg columns
+    assert scaled_condition_number(J, scale) == pytest.approx(
+        scaled_condition_number(J_deg, np.linalg.norm(J_deg, axis=0)))
+    assert scaled_condition_number(J[:5], scale) == float("inf")
