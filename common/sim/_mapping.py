@@ -1,0 +1,61 @@
+"""Build a frozen config dataclass from a plain mapping (a TOML table), strictly."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any, TypeVar
+
+from common.errors import ConfigError
+
+T = TypeVar("T")
+
+
+def _coerce(name: str, value: Any, default: Any) -> Any:
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} must be true or false, got {value!r}")
+        return value
+    if isinstance(default, int | float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{name} must be a number, got {value!r}")
+        if isinstance(default, int) and value != int(value):
+            raise ConfigError(f"{name} must be a whole number, got {value!r}")
+        return type(default)(value)
+    if isinstance(default, tuple):
+        if not isinstance(value, list | tuple) or len(value) != len(default):
+            raise ConfigError(f"{name} must be a list of {len(default)} values, got {value!r}")
+        return tuple(_coerce(f"{name}[{i}]", v, d) for i, (v, d) in enumerate(
+            zip(value, default, strict=True)))
+    if isinstance(default, str) and not isinstance(value, str):
+        raise ConfigError(f"{name} must be a string, got {value!r}")
+    return value
+
+
+def dataclass_from_mapping(cls: type[T], mapping: Mapping[str, Any], section: str) -> T:
+    """``cls(**mapping)`` with unknown keys and wrong types reported as ConfigError.
+
+    ``section`` prefixes key names in messages (``[sim] blur_sigma_px must be a number``).
+    Fields that are themselves dataclasses are built from nested mappings. A ValueError from
+    the dataclass's own validation is re-raised as ConfigError naming the section.
+    """
+    if not isinstance(mapping, Mapping):
+        raise ConfigError(f"[{section}] must be a table of keys, got {type(mapping).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(mapping) - set(fields))
+    if unknown:
+        raise ConfigError(f"[{section}] unknown key(s) {unknown}; known: {sorted(fields)}")
+    defaults = cls()  # type: ignore[call-arg]
+    kwargs = {}
+    for key, value in mapping.items():
+        default = getattr(defaults, key)
+        if dataclasses.is_dataclass(default):
+            kwargs[key] = dataclass_from_mapping(type(default), value, f"{section}.{key}")
+        else:
+            kwargs[key] = _coerce(f"[{section}] {key}", value, default)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except ValueError as exc:
+        raise ConfigError(f"[{section}] {exc}") from exc

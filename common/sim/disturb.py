@@ -1,0 +1,288 @@
+"""Disturbances of the cell's images: lamp, welding sparks, reflections, partial occlusion.
+
+The paper (section 4) used a lamp to distract the corner tracker; welding sparks and changing
+light are the other outlier sources it names. Each disturbance is a frozen object that knows
+how to paint itself onto a radiance patch; a :class:`Disturber` is the seeded, stateful process
+that decides which disturbances are on in each frame of each camera (a lamp *episode* spans
+many consecutive frames; sparks last one frame). Rendering stays a pure function of the objects.
+
+Geometry of every disturbance is in pixels *relative to the true corner* of the camera
+(``du = u - u_corner``, ``dv = v - v_corner``), so disturbances stay near the corner whatever
+the pose. Brightness is in grey levels of radiance (before vignetting and exposure); the
+rendered image saturates at 255, so a lamp blob is flat white with sharp edges.
+
+Kinds (the names reported in ``Frame.disturbances``): ``"lamp"``, ``"sparks"``,
+``"reflection"``, ``"occlusion"``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from common.sim._mapping import dataclass_from_mapping
+
+KINDS: tuple[str, ...] = ("lamp", "sparks", "reflection", "occlusion")
+
+
+def ramp(sd_px: np.ndarray, step_px: float) -> np.ndarray:
+    """Anti-aliased coverage of the region ``sd < 0``: ``clip(0.5 - sd / step, 0, 1)``."""
+    return np.clip(0.5 - sd_px / step_px, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class Patch:
+    """Where a disturbance paints: pixel offsets from the corner and the image edge directions.
+
+    ``du`` (1, w) and ``dv`` (h, 1) broadcast to the patch; ``edge_dirs_px`` (2, 2) are unit
+    vectors from the corner along straight edge 0 (parallel to CAR X) and edge 1 (CAR Y);
+    ``step_px`` is the grid spacing (1 in full detail).
+    """
+
+    du: np.ndarray
+    dv: np.ndarray
+    edge_dirs_px: np.ndarray
+    step_px: float = 1.0
+
+
+@dataclass(frozen=True)
+class Lamp:
+    """A lamp's glare: a saturated ellipse with sharp edges plus a soft Gaussian halo."""
+
+    kind: ClassVar[str] = "lamp"
+    center_px: tuple[float, float]
+    semi_axes_px: tuple[float, float]
+    angle_rad: float
+    peak: float
+    halo_sigma_px: float
+    halo_peak: float
+
+    def paint(self, radiance: np.ndarray, p: Patch) -> None:
+        """``I += peak * inside(ellipse) + halo_peak * exp(-d^2 / (2 sigma^2))`` in place."""
+        x, y = p.du - self.center_px[0], p.dv - self.center_px[1]
+        c, s = np.cos(self.angle_rad), np.sin(self.angle_rad)
+        xr, yr = (c * x + s * y) / self.semi_axes_px[0], (-s * x + c * y) / self.semi_axes_px[1]
+        rho = np.sqrt(xr * xr + yr * yr)
+        radiance += self.peak * ramp((rho - 1.0) * min(self.semi_axes_px), p.step_px)
+        radiance += self.halo_peak * np.exp(-(x * x + y * y) / (2 * self.halo_sigma_px ** 2))
+
+
+@dataclass(frozen=True)
+class Sparks:
+    """Welding sparks: short bright streaks ``(x0, y0, x1, y1)`` of width ``width_px``."""
+
+    kind: ClassVar[str] = "sparks"
+    segments_px: tuple[tuple[float, float, float, float], ...]
+    width_px: float
+    peak: float
+
+    def paint(self, radiance: np.ndarray, p: Patch) -> None:
+        """Distance to each segment ``d = |p - a - t (b - a)|``, ``t`` clipped to [0, 1]."""
+        for x0, y0, x1, y1 in self.segments_px:
+            ex, ey = x1 - x0, y1 - y0
+            px, py = p.du - x0, p.dv - y0
+            t = np.clip((px * ex + py * ey) / max(ex * ex + ey * ey, 1e-9), 0.0, 1.0)
+            d = np.hypot(px - t * ex, py - t * ey)
+            radiance += self.peak * ramp(d - 0.5 * self.width_px, max(p.step_px, 1.0))
+
+
+@dataclass(frozen=True)
+class Reflection:
+    """A bright band on the glossy paint, parallel to straight edge ``edge`` (0 or 1).
+
+    The band's centre line is ``offset_px`` from the edge (signed, along the edge's left
+    normal), it starts ``start_px`` from the corner and is ``length_px`` long; its profile
+    across is Gaussian with ``sigma_px``, its ends fade over 6 px.
+    """
+
+    kind: ClassVar[str] = "reflection"
+    edge: int
+    offset_px: float
+    start_px: float
+    length_px: float
+    sigma_px: float
+    peak: float
+
+    def paint(self, radiance: np.ndarray, p: Patch) -> None:
+        """``I += peak * exp(-(n.d - offset)^2 / 2 sigma^2) * window(e.d)`` in place."""
+        ex, ey = p.edge_dirs_px[self.edge]
+        along = p.du * ex + p.dv * ey - self.start_px
+        across = -p.du * ey + p.dv * ex - self.offset_px
+        window = np.clip(np.minimum(along, self.length_px - along) / 6.0, 0.0, 1.0)
+        radiance += self.peak * window * np.exp(-across * across / (2 * self.sigma_px ** 2))
+
+
+@dataclass(frozen=True)
+class Occlusion:
+    """An object (a cable, a gripper finger) covering part of an edge: a convex polygon.
+
+    ``vertices_px`` (counter-clockwise in the image's y-down coordinates is not required:
+    the polygon is the intersection of the half-planes on the centroid's side of each side).
+    Inside, the radiance is replaced by ``level`` (dark or bright).
+    """
+
+    kind: ClassVar[str] = "occlusion"
+    vertices_px: tuple[tuple[float, float], ...]
+    level: float
+
+    def paint(self, radiance: np.ndarray, p: Patch) -> None:
+        """``sd = max_i n_i.(x - v_i)`` over the sides; ``I += (level - I) * coverage``."""
+        v = np.asarray(self.vertices_px, dtype=float)
+        centre = v.mean(axis=0)
+        sd = None
+        for a, b in zip(v, np.roll(v, -1, axis=0), strict=True):
+            n = np.array([b[1] - a[1], a[0] - b[0]]) / np.hypot(*(b - a))
+            if n @ (centre - a) > 0:
+                n = -n
+            side = (p.du - a[0]) * n[0] + (p.dv - a[1]) * n[1]
+            sd = side if sd is None else np.maximum(sd, side)
+        cover = ramp(sd, p.step_px)
+        radiance += (self.level - radiance) * cover
+
+
+Disturbance = Lamp | Sparks | Reflection | Occlusion
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """Rates (probability per frame and camera that an episode starts) and strengths.
+
+    ``*_frames`` is the (min, max) length of an episode in frames (sparks: always one frame).
+    ``*_strength`` scales brightness (lamp, sparks, reflection) or size (occlusion); 1 is the
+    default, realistic strength. ``near_corner_px`` bounds the distance of a disturbance's
+    centre from the true corner. All rates 0 (the default): no disturbance.
+    """
+
+    lamp_rate: float = 0.0
+    lamp_frames: tuple[int, int] = (20, 80)
+    lamp_strength: float = 1.0
+    spark_rate: float = 0.0
+    spark_count: tuple[int, int] = (1, 6)
+    spark_strength: float = 1.0
+    reflection_rate: float = 0.0
+    reflection_frames: tuple[int, int] = (5, 40)
+    reflection_strength: float = 1.0
+    occlusion_rate: float = 0.0
+    occlusion_frames: tuple[int, int] = (10, 60)
+    occlusion_strength: float = 1.0
+    near_corner_px: float = 60.0
+
+    def __post_init__(self) -> None:
+        for kind in ("lamp", "spark", "reflection", "occlusion"):
+            rate, strength = getattr(self, f"{kind}_rate"), getattr(self, f"{kind}_strength")
+            if not 0.0 <= rate <= 1.0:
+                raise ValueError(f"{kind}_rate is a probability per frame: put it in [0, 1]")
+            if strength < 0:
+                raise ValueError(f"{kind}_strength must be >= 0")
+        for name in ("lamp_frames", "spark_count", "reflection_frames", "occlusion_frames"):
+            lo, hi = getattr(self, name)
+            if not 1 <= lo <= hi:
+                raise ValueError(f"{name} must be (min, max) with 1 <= min <= max")
+        if self.near_corner_px < 0:
+            raise ValueError("near_corner_px must be >= 0")
+
+    @classmethod
+    def from_mapping(cls, mapping: Mapping[str, Any]) -> DisturbanceConfig:
+        """From a TOML table; unknown keys or bad values raise ConfigError."""
+        return dataclass_from_mapping(cls, mapping, "disturbances")
+
+
+def _near(rng: np.random.Generator, radius_px: float) -> np.ndarray:
+    """A point uniformly distributed in the disc of ``radius_px`` around the corner."""
+    r, phi = radius_px * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi)
+    return np.array([r * np.cos(phi), r * np.sin(phi)])
+
+
+def _sample_lamp(rng: np.random.Generator, cfg: DisturbanceConfig) -> Lamp:
+    c = _near(rng, cfg.near_corner_px)
+    return Lamp(center_px=(float(c[0]), float(c[1])),
+                semi_axes_px=(float(rng.uniform(10, 35)), float(rng.uniform(6, 20))),
+                angle_rad=float(rng.uniform(0, np.pi)), peak=400.0 * cfg.lamp_strength,
+                halo_sigma_px=float(rng.uniform(25, 60)),
+                halo_peak=float(rng.uniform(60, 140)) * cfg.lamp_strength)
+
+
+def _sample_sparks(rng: np.random.Generator, cfg: DisturbanceConfig) -> Sparks:
+    n = int(rng.integers(cfg.spark_count[0], cfg.spark_count[1] + 1))
+    segments = []
+    for _ in range(n):
+        a = _near(rng, cfg.near_corner_px)
+        length, phi = rng.uniform(8, 40), rng.uniform(0, 2 * np.pi)
+        b = a + length * np.array([np.cos(phi), np.sin(phi)])
+        segments.append((float(a[0]), float(a[1]), float(b[0]), float(b[1])))
+    return Sparks(segments_px=tuple(segments), width_px=float(rng.uniform(1.0, 2.5)),
+                  peak=float(rng.uniform(200, 350)) * cfg.spark_strength)
+
+
+def _sample_reflection(rng: np.random.Generator, cfg: DisturbanceConfig) -> Reflection:
+    return Reflection(edge=int(rng.integers(0, 2)),
+                      offset_px=float(rng.choice([-1, 1]) * rng.uniform(4, 20)),
+                      start_px=float(rng.uniform(-10, 40)), length_px=float(rng.uniform(60, 200)),
+                      sigma_px=float(rng.uniform(1.5, 4.0)),
+                      peak=float(rng.uniform(60, 120)) * cfg.reflection_strength)
+
+
+def _sample_occlusion(rng: np.random.Generator, cfg: DisturbanceConfig) -> Occlusion:
+    centre = _near(rng, cfg.near_corner_px)
+    phi = rng.uniform(0, np.pi)
+    along, across = np.array([np.cos(phi), np.sin(phi)]), np.array([-np.sin(phi), np.cos(phi)])
+    half_w = rng.uniform(8, 20) * cfg.occlusion_strength
+    half_l = rng.uniform(40, 120) * cfg.occlusion_strength
+    corners = [centre + sa * half_l * along + sb * half_w * across
+               for sa, sb in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
+    level = float(rng.choice([rng.uniform(5, 25), rng.uniform(220, 255)]))
+    return Occlusion(vertices_px=tuple((float(p[0]), float(p[1])) for p in corners), level=level)
+
+
+SAMPLERS: dict[str, Callable[[np.random.Generator, DisturbanceConfig], Any]] = {
+    "lamp": _sample_lamp, "sparks": _sample_sparks, "reflection": _sample_reflection,
+    "occlusion": _sample_occlusion}
+
+
+def sample_disturbance(kind: str, rng: np.random.Generator,
+                       config: DisturbanceConfig | None = None) -> Disturbance:
+    """One random disturbance of ``kind`` (one of :data:`KINDS`), e.g. for ``ibvs render``."""
+    if kind not in SAMPLERS:
+        raise ValueError(f"unknown disturbance {kind!r}; choose from {', '.join(KINDS)}")
+    return SAMPLERS[kind](rng, config or DisturbanceConfig())
+
+
+class Disturber:
+    """The seeded disturbance process: which disturbances are on in each camera's next frame.
+
+    Each camera has its own generator (seeded by ``(seed, camera)``), so a camera's sequence
+    does not depend on how calls for different cameras interleave. Per kind and camera, when
+    no episode is on, one starts with probability ``<kind>_rate``; it lasts a number of frames
+    drawn from ``<kind>_frames`` (sparks: one frame) with the same object throughout.
+    """
+
+    def __init__(self, config: DisturbanceConfig | None = None, seed: int = 0) -> None:
+        self.config = config or DisturbanceConfig()
+        self._seed = int(seed)
+        self._rngs: dict[int, np.random.Generator] = {}
+        self._episodes: dict[tuple[int, str], tuple[int, Disturbance]] = {}
+
+    def _rate_and_frames(self, kind: str) -> tuple[float, tuple[int, int]]:
+        c = self.config
+        return {"lamp": (c.lamp_rate, c.lamp_frames), "sparks": (c.spark_rate, (1, 1)),
+                "reflection": (c.reflection_rate, c.reflection_frames),
+                "occlusion": (c.occlusion_rate, c.occlusion_frames)}[kind]
+
+    def next_frame(self, camera: int) -> tuple[Disturbance, ...]:
+        """Advance camera ``camera`` by one frame; the disturbances on in that frame."""
+        rng = self._rngs.setdefault(camera, np.random.default_rng([self._seed, camera]))
+        active = []
+        for kind in KINDS:
+            left, obj = self._episodes.get((camera, kind), (0, None))
+            if left <= 0:
+                rate, (lo, hi) = self._rate_and_frames(kind)
+                if rate <= 0 or rng.uniform() >= rate:
+                    continue
+                left, obj = int(rng.integers(lo, hi + 1)), sample_disturbance(kind, rng,
+                                                                              self.config)
+            self._episodes[(camera, kind)] = (left - 1, obj)
+            active.append(obj)
+        return tuple(active)

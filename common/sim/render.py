@@ -1,0 +1,194 @@
+"""Render one grey camera frame of the roof corner: a pure function of the view and the rng.
+
+Pipeline per pixel centre ``(u, v)`` of the rendered region (section 4's CCD cameras):
+
+1. ray: the undistorted normalized ray ``(x, y)`` of the pixel (a per-camera cached map, so
+   the radial distortion is rendered exactly as :func:`common.sim.camera.distort_to_px`
+   projects the truth);
+2. roof point: ``[X, Y, W]^T = H^-1 [x, y, 1]^T`` with ``H = [r1 r2 t]`` of ``T_cam_car``
+   (the roof is the plane ``Z = 0`` of CAR);
+3. signed distance ``sd`` (mm) to the opening's rounded boundary, converted to pixels by the
+   local gradient ``|grad_px sd|`` (central differences), and the anti-aliased area coverage
+   ``clip(0.5 - sd_px / step, 0, 1)`` of the opening (symmetric, so the edge's 50 % level is
+   exactly on the true edge);
+4. radiance: roof and opening grey levels with a gentle shading gradient; disturbances painted
+   on top (:mod:`common.sim.disturb`);
+5. optics and sensor: Gaussian blur (``blur_sigma_px``), vignetting ``(1 + r^2)^(-2 v)``
+   (cos^4 law for ``v = 1``), exposure gain, noise ``N(0, read^2 + shot * I)`` from a
+   precomputed standard-normal tile at a random offset, rounding and saturation to uint8.
+
+In ROI mode only the window (plus the blur margin) is rendered in full detail; the rest of the
+frame is a coarse (1/8 resolution, noiseless) upsampled fill meant for display only. Inside the
+window the result equals the full-detail frame for the same rng state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from common.sim.disturb import Disturbance, Patch
+from common.sim.geometry import SunroofGeometry
+
+COARSE_STEP_PX = 8
+NOISE_PAD_PX = 128
+
+
+@dataclass(frozen=True)
+class Look:
+    """Radiance of the scene in grey levels, and the optics and sensor.
+
+    ``shading_per_m``: relative change of the roof and opening levels per metre along CAR X
+    (paint and light are never perfectly uniform).
+    """
+
+    roof_level: float = 165.0
+    opening_level: float = 35.0
+    shading_per_m: float = 0.15
+    blur_sigma_px: float = 0.9
+    vignetting: float = 1.0
+    exposure: float = 1.0
+    read_noise: float = 1.2
+    shot_noise: float = 0.02
+
+    def __post_init__(self) -> None:
+        if not 0.3 <= self.blur_sigma_px <= 5.0:
+            raise ValueError("blur_sigma_px must be in [0.3, 5] px")
+        if min(self.vignetting, self.exposure, self.read_noise, self.shot_noise) < 0:
+            raise ValueError("vignetting, exposure, read_noise and shot_noise must be >= 0")
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """What the renderer needs of one camera at one pose (built by :class:`SimCell`).
+
+    ``plane_from_ray`` (3x3) maps homogeneous normalized rays to the roof plane (mm);
+    ``rays`` (H, W, 2) float32, ``gain`` (H, W) float32 vignetting and ``noise``
+    (H + pad, W + pad) float32 standard normal are per-camera caches.
+    """
+
+    plane_from_ray: np.ndarray
+    corner_px: np.ndarray
+    edge_dirs_px: np.ndarray
+    rays: np.ndarray
+    gain: np.ndarray
+    noise: np.ndarray
+
+
+def vignetting_gain(rays: np.ndarray, strength: float) -> np.ndarray:
+    """``(1 + x^2 + y^2)^(-2 strength)`` per pixel, float32 (H, W)."""
+    r2 = rays[..., 0] ** 2 + rays[..., 1] ** 2
+    return np.power(1.0 + r2, -2.0 * strength).astype(np.float32)
+
+
+def _opening_coverage(sd_mm: np.ndarray, step_px: float) -> np.ndarray:
+    """Coverage of the opening ``sd < 0`` with ``sd`` converted to grid cells by its gradient."""
+    gx = cv2.Sobel(sd_mm, cv2.CV_32F, 1, 0, ksize=1, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.Sobel(sd_mm, cv2.CV_32F, 0, 1, ksize=1, borderType=cv2.BORDER_REPLICATE)
+    mm_per_cell = cv2.magnitude(gx, gy)
+    mm_per_cell *= 0.5
+    np.maximum(mm_per_cell, 1e-6, out=mm_per_cell)
+    sd_cells = sd_mm / mm_per_cell
+    return np.clip(0.5 - sd_cells, 0.0, 1.0, out=sd_cells)
+
+
+def scene_radiance(view: CameraView, rays: np.ndarray, geometry: SunroofGeometry,
+                   look: Look, step_px: float) -> np.ndarray:
+    """Noiseless, unblurred radiance (h, w) float32 of the roof and opening at ``rays``."""
+    plane = cv2.perspectiveTransform(np.ascontiguousarray(rays), view.plane_from_ray)
+    X, Y = plane[..., 0], plane[..., 1]
+    cover = _opening_coverage(geometry.signed_distance_mm(X, Y), step_px)
+    shade = 1.0 + (look.shading_per_m * 1e-3) * X
+    radiance = (look.opening_level - look.roof_level) * cover
+    radiance += look.roof_level
+    radiance *= shade
+    return radiance
+
+
+def _paint(radiance: np.ndarray, view: CameraView, x0: int, y0: int, step: int,
+           disturbances: Sequence[Disturbance]) -> None:
+    if not disturbances:
+        return
+    h, w = radiance.shape
+    du = (x0 + step * np.arange(w, dtype=np.float32) - view.corner_px[0])[None, :]
+    dv = (y0 + step * np.arange(h, dtype=np.float32) - view.corner_px[1])[:, None]
+    patch = Patch(du=du, dv=dv, edge_dirs_px=view.edge_dirs_px, step_px=float(step))
+    for d in disturbances:
+        d.paint(radiance, patch)
+
+
+def _sensor(blurred: np.ndarray, gain: np.ndarray, noise: np.ndarray, look: Look) -> np.ndarray:
+    """Vignetting, exposure and noise, then rounding to uint8: (h, w) float32 -> uint8."""
+    signal = blurred * gain
+    signal *= look.exposure
+    sigma = np.sqrt(look.read_noise ** 2 + look.shot_noise * np.maximum(signal, 0.0))
+    signal += sigma * noise
+    return np.clip(signal + 0.5, 0, 255).astype(np.uint8)
+
+
+def _blur_margin(look: Look) -> int:
+    return int(np.ceil(3.0 * look.blur_sigma_px))
+
+
+def _detail(view: CameraView, geometry: SunroofGeometry, look: Look, box: tuple[int, ...],
+            disturbances: Sequence[Disturbance], noise_xy: tuple[int, int]) -> np.ndarray:
+    """Full-detail uint8 pixels of ``box = (x0, y0, w, h)`` (clipped to the image)."""
+    H, W = view.gain.shape
+    x0, y0, w, h = box
+    m = _blur_margin(look)
+    ex0, ey0, ex1, ey1 = max(x0 - m, 0), max(y0 - m, 0), min(x0 + w + m, W), min(y0 + h + m, H)
+    radiance = scene_radiance(view, view.rays[ey0:ey1, ex0:ex1], geometry, look, 1.0)
+    _paint(radiance, view, ex0, ey0, 1, disturbances)
+    k = 2 * m + 1
+    blurred = cv2.GaussianBlur(radiance, (k, k), look.blur_sigma_px,
+                               borderType=cv2.BORDER_REFLECT_101)
+    blurred = blurred[y0 - ey0:y0 - ey0 + h, x0 - ex0:x0 - ex0 + w]
+    nx, ny = noise_xy
+    noise = view.noise[ny + y0:ny + y0 + h, nx + x0:nx + x0 + w]
+    return _sensor(blurred, view.gain[y0:y0 + h, x0:x0 + w], noise, look)
+
+
+def _coarse_fill(view: CameraView, geometry: SunroofGeometry, look: Look,
+                 disturbances: Sequence[Disturbance]) -> np.ndarray:
+    """The whole frame at 1/8 resolution, noiseless and unblurred, upsampled: uint8 (H, W)."""
+    H, W = view.gain.shape
+    s, o = COARSE_STEP_PX, COARSE_STEP_PX // 2
+    radiance = scene_radiance(view, view.rays[o::s, o::s], geometry, look, float(s))
+    _paint(radiance, view, o, o, s, disturbances)
+    radiance *= view.gain[o::s, o::s]
+    radiance *= look.exposure
+    small = np.clip(radiance + 0.5, 0, 255).astype(np.uint8)
+    return cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
+
+
+def clip_roi(roi: Sequence[int], width_px: int, height_px: int) -> tuple[int, int, int, int]:
+    """``(x0, y0, w, h)`` clipped to the image; ValueError if nothing of it is inside."""
+    if len(roi) != 4:
+        raise ValueError(f"roi is (x0, y0, w, h) in px, got {roi!r}")
+    x0, y0, w, h = (round(float(v)) for v in roi)
+    x1, y1 = min(x0 + w, width_px), min(y0 + h, height_px)
+    x0, y0 = max(x0, 0), max(y0, 0)
+    if x1 - x0 < 1 or y1 - y0 < 1:
+        raise ValueError(f"roi {tuple(roi)} lies outside the {width_px}x{height_px} image")
+    return x0, y0, x1 - x0, y1 - y0
+
+
+def render_image(view: CameraView, geometry: SunroofGeometry, look: Look,
+                 rng: np.random.Generator, disturbances: Sequence[Disturbance] = (),
+                 roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """The (H, W) uint8 frame; ``roi`` (already clipped) limits the full detail to a window.
+
+    Draws exactly two integers from ``rng`` (the noise-tile offset), so a full-frame and an
+    ROI render with equally seeded generators share their noise pixel for pixel.
+    """
+    H, W = view.gain.shape
+    noise_xy = (int(rng.integers(0, NOISE_PAD_PX)), int(rng.integers(0, NOISE_PAD_PX)))
+    if roi is None:
+        return _detail(view, geometry, look, (0, 0, W, H), disturbances, noise_xy)
+    image = _coarse_fill(view, geometry, look, disturbances)
+    x0, y0, w, h = roi
+    image[y0:y0 + h, x0:x0 + w] = _detail(view, geometry, look, roi, disturbances, noise_xy)
+    return image
