@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 CORNER_SIGNS: tuple[tuple[int, int], ...] = ((1, 1), (-1, 1), (-1, -1), (1, -1))
@@ -63,8 +64,13 @@ class SunroofGeometry:
         r = self.corner_radius_mm
         qx = np.abs(X) - (self.half_length_mm - r)
         qy = np.abs(Y) - (self.half_width_mm - r)
-        outside = np.hypot(np.maximum(qx, 0), np.maximum(qy, 0))
-        inside = np.minimum(np.maximum(qx, qy), 0)
-        outside += inside
-        outside -= r
-        return outside
+        inside = np.maximum(qx, qy)
+        np.minimum(inside, 0, out=inside)
+        np.maximum(qx, 0, out=qx)
+        np.maximum(qy, 0, out=qy)
+        # cv2.magnitude is ~3x faster than np.hypot on the renderer's float32 images
+        fast = qx.ndim == 2 and qx.dtype == np.float32 and qy.dtype == np.float32
+        sd = cv2.magnitude(qx, qy) if fast else np.hypot(qx, qy)
+        sd += inside
+        sd -= r
+        return sd

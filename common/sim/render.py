@@ -99,12 +99,13 @@ def scene_radiance(view: CameraView, rays: np.ndarray, geometry: SunroofGeometry
                    look: Look, step_px: float) -> np.ndarray:
     """Noiseless, unblurred radiance (h, w) float32 of the roof and opening at ``rays``."""
     plane = cv2.perspectiveTransform(np.ascontiguousarray(rays), view.plane_from_ray)
-    X, Y = plane[..., 0], plane[..., 1]
-    cover = _opening_coverage(geometry.signed_distance_mm(X, Y), step_px)
-    shade = 1.0 + (look.shading_per_m * 1e-3) * X
-    radiance = (look.opening_level - look.roof_level) * cover
+    X, Y = cv2.split(plane)
+    radiance = _opening_coverage(geometry.signed_distance_mm(X, Y), step_px)
+    radiance *= look.opening_level - look.roof_level
     radiance += look.roof_level
-    radiance *= shade
+    X *= look.shading_per_m * 1e-3
+    X += 1.0
+    radiance *= X
     return radiance
 
 
@@ -124,9 +125,20 @@ def _sensor(blurred: np.ndarray, gain: np.ndarray, noise: np.ndarray, look: Look
     """Vignetting, exposure and noise, then rounding to uint8: (h, w) float32 -> uint8."""
     signal = blurred * gain
     signal *= look.exposure
-    sigma = np.sqrt(look.read_noise ** 2 + look.shot_noise * np.maximum(signal, 0.0))
-    signal += sigma * noise
-    return np.clip(signal + 0.5, 0, 255).astype(np.uint8)
+    sigma = np.maximum(signal, 0.0)
+    sigma *= look.shot_noise
+    sigma += look.read_noise ** 2
+    np.sqrt(sigma, out=sigma)
+    sigma *= noise
+    signal += sigma
+    return _to_uint8(signal)
+
+
+def _to_uint8(signal: np.ndarray) -> np.ndarray:
+    """Round to nearest and saturate to [0, 255], in place then converted: uint8."""
+    signal += 0.5
+    np.clip(signal, 0, 255, out=signal)
+    return signal.astype(np.uint8)
 
 
 def _blur_margin(look: Look) -> int:
@@ -160,8 +172,7 @@ def _coarse_fill(view: CameraView, geometry: SunroofGeometry, look: Look,
     _paint(radiance, view, o, o, s, disturbances)
     radiance *= view.gain[o::s, o::s]
     radiance *= look.exposure
-    small = np.clip(radiance + 0.5, 0, 255).astype(np.uint8)
-    return cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
+    return cv2.resize(_to_uint8(radiance), (W, H), interpolation=cv2.INTER_LINEAR)
 
 
 def clip_roi(roi: Sequence[int], width_px: int, height_px: int) -> tuple[int, int, int, int]:
