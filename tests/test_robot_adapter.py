@@ -1,0 +1,238 @@
+"""`ibvs robot-adapter` as a real process over Zenoh on loopback.
+
+Behaviour is tested in lockstep mode (simulated time: nothing depends on how loaded the machine
+is); the late limit and SIGTERM in realtime mode, where only the wall clock can make cycles
+late. Every wait is for a condition with a timeout; processes run in their own process group
+and are ended by pid.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from common.bus import Bus, BusConfig
+from common.krc import DEFAULT_START_POSE_MM_DEG
+from common.messages import Command, RobotCorrection, RobotState
+
+pytestmark = pytest.mark.integration
+ROOT = Path(__file__).resolve().parents[1]
+START_TIMEOUT_S = 20.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class StateLog:
+    """Every robot/state the test receives, with a wait for a condition on them."""
+
+    def __init__(self) -> None:
+        self.states: list[RobotState] = []
+        self._cv = threading.Condition()
+
+    def add(self, msg: RobotState, _key: str) -> None:
+        with self._cv:
+            self.states.append(msg)
+            self._cv.notify_all()
+
+    def wait(self, pred: Callable[[RobotState], bool], timeout_s: float) -> RobotState:
+        """The first state (oldest first) satisfying ``pred``; fails after ``timeout_s``."""
+        found: list[RobotState] = []
+
+        def check() -> bool:
+            found[:] = [s for s in self.states if pred(s)][:1]
+            return bool(found)
+
+        with self._cv:
+            assert self._cv.wait_for(check, timeout=timeout_s), (
+                f"no matching robot/state within {timeout_s} s; last: "
+                f"{self.states[-1] if self.states else None}")
+        return found[0]
+
+
+class AdapterProcess:
+    """An adapter process and a test-side bus connected to it."""
+
+    def __init__(self, *flags: str) -> None:
+        self.cell = "t" + uuid.uuid4().hex[:10]
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "robot-adapter", "--cell", self.cell,
+             "--listen", self.endpoint, "--connect", self.endpoint, "--log-level", "warning",
+             *flags], cwd=ROOT, start_new_session=True, stderr=subprocess.PIPE, text=True)
+        self.log = StateLog()
+        self.bus = Bus(self.cell, "test-driver", BusConfig(connect=(self.endpoint,)))
+        self.bus.subscribe(RobotState.KEY, RobotState, self.log.add)
+        self.correction = self.bus.publisher(RobotCorrection)
+        assert self.bus.wait_for_alive(["robot-adapter"], START_TIMEOUT_S), self.stderr()
+        self.first = self.log.wait(lambda s: True, START_TIMEOUT_S)
+
+    def send(self, ipoc: int, rkorr: list[float]) -> None:
+        self.correction.put(RobotCorrection(ipoc=ipoc, rkorr=rkorr))
+
+    def command(self, name: str) -> object:
+        reply = self.bus.query("robot/command", Command(command=name), timeout_s=5.0)
+        assert reply is not None, "no reply to robot/command"
+        return reply
+
+    def stderr(self) -> str:
+        if self.proc.poll() is None:
+            return "(still running)"
+        return self.proc.stderr.read() if self.proc.stderr else ""
+
+    def end(self) -> int:
+        """SIGTERM to the process (by pid), wait; SIGKILL its group if it hangs."""
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(timeout=10)
+            raise
+
+    def close(self) -> None:
+        try:
+            if self.proc.poll() is None:
+                self.end()
+        finally:
+            self.bus.close()
+
+
+@pytest.fixture
+def adapter() -> Iterator[Callable[..., AdapterProcess]]:
+    started: list[AdapterProcess] = []
+
+    def start(*flags: str) -> AdapterProcess:
+        started.append(AdapterProcess(*flags))
+        return started[-1]
+
+    yield start
+    for a in started:
+        a.close()
+
+
+def drive(a: AdapterProcess, rkorr_for: Callable[[int], list[float] | None], cycles: int
+          ) -> list[RobotState]:
+    """Lockstep servo: answer each state, from the newest one seen on, with
+    ``rkorr_for(ipoc)`` (None: no answer); returns the states answered."""
+    ipoc, seen = a.log.states[-1].ipoc, []
+    for _ in range(cycles):
+        state = a.log.wait(lambda s, k=ipoc: s.ipoc == k, 10.0)
+        seen.append(state)
+        rkorr = rkorr_for(state.ipoc)
+        if rkorr is not None:
+            a.send(state.ipoc, rkorr)
+        ipoc += 1
+    return seen
+
+
+def activate_realtime(a: AdapterProcess, tries: int = 50) -> RobotState:
+    """Answer the newest state with a zero correction until one lands before its deadline
+    (sensor-guided motion then is active); returns the first active state."""
+    ipoc = a.log.states[-1].ipoc
+    for _ in range(tries):
+        state = a.log.wait(lambda s, k=ipoc: s.ipoc > k, 5.0)
+        if state.active:
+            return state
+        ipoc = a.log.states[-1].ipoc
+        a.send(ipoc, [0.0] * 6)
+    raise AssertionError(f"no correction accepted in {tries} cycles")
+
+
+def test_lockstep_corrections_move_rsol_and_rist_follows(adapter):
+    a = adapter("--mode", "lockstep", "--lockstep-timeout", "3")
+    assert a.first.mode == "lockstep" and a.first.status == "running" and not a.first.active
+    x0, first = a.log.states[-1].rsol[0], a.log.states[-1].ipoc
+    states = drive(a, lambda k: [0.5, 0, 0, 0, 0, 0] if k < first + 10 else [0.0] * 6, 40)
+    last = states[-1]
+    assert last.rsol[0] == pytest.approx(x0 + 5.0)
+    assert last.rist[0] == pytest.approx(x0 + 5.0, abs=0.1)
+    assert last.delay == 0 and last.active and last.status == "running"
+    ipocs = [s.ipoc for s in states]
+    assert ipocs == list(range(ipocs[0], ipocs[0] + 40))
+
+
+def test_lockstep_rejects_bad_payloads_and_wrong_ipoc(adapter):
+    a = adapter("--mode", "lockstep", "--lockstep-timeout", "0.3")
+    state = a.log.states[-1]
+    raw = a.bus.key(RobotCorrection.KEY)
+    a.bus.session.put(raw, b"\xc1 not msgpack")
+    a.bus.session.put(raw, RobotCorrection(ipoc=1, rkorr=[0.0] * 6).encode()[:-3])
+    a.send(state.ipoc + 5, [1.0, 0, 0, 0, 0, 0])  # future ipoc
+    after = a.log.wait(lambda s: s.ipoc >= state.ipoc + 3 and s.rejected >= 3, 10.0)
+    assert after.rsol == state.rsol and after.status == "running"
+    assert not after.active and after.delay == 0  # never activated by a rejected reply
+
+
+def test_lockstep_clamps_a_too_large_step(adapter):
+    a = adapter("--mode", "lockstep")
+    x0, first = a.log.states[-1].rsol[0], a.log.states[-1].ipoc
+    drive(a, lambda k: [50.0, 0, 0, 0, 0, 0] if k == first else [0.0] * 6, 3)
+    last = a.log.wait(lambda s: s.clamped == 1, 5.0)
+    assert last.rsol[0] == pytest.approx(x0 + 4.0)
+
+
+def test_lockstep_same_seed_same_states(adapter):
+    moves_from = 8  # zero answers before: the same states whichever cycle each run saw first
+
+    def wiggle(ipoc: int) -> list[float]:
+        if ipoc < moves_from:
+            return [0.0] * 6
+        return [0.3 * (-1) ** (ipoc // 4), 0.1, 0.0, 0.0, 0.0, 0.01]
+
+    runs = [adapter("--mode", "lockstep", "--seed", "11") for _ in range(2)]
+    assert all(a.log.states[-1].ipoc < moves_from for a in runs)
+    states = [{s.ipoc: s.rist + s.rsol for s in drive(a, wiggle, 30)} for a in runs]
+    common = sorted(set(states[0]) & set(states[1]))
+    assert len(common) >= 25  # they may have started answering one or two cycles apart
+    assert [states[0][k] for k in common] == [states[1][k] for k in common]
+    other = adapter("--mode", "lockstep", "--seed", "12")
+    other_states = {s.ipoc: s.rist for s in drive(other, wiggle, 10)}
+    shared = sorted(set(other_states) & set(states[0]))
+    assert [other_states[k] for k in shared] != [states[0][k][:6] for k in shared]
+
+
+def test_realtime_missing_corrections_stop_it_with_a_reason(adapter):
+    a = adapter("--mode", "realtime", "--max-late", "5")
+    idle = a.log.wait(lambda s: s.ipoc >= a.first.ipoc + 20, 10.0)
+    assert idle.status == "running" and idle.delay == 0 and not idle.active
+    activate_realtime(a)
+    stopped = a.log.wait(lambda s: s.status == "stopped", 10.0)
+    assert stopped.stop_reason == "RSI stopped: 6 late corrections (limit 5)"
+    assert stopped.delay == 6
+    reply = a.command("enable")
+    assert reply.ok and reply.data["status"] == "running"
+    a.log.wait(lambda s: s.ipoc > stopped.ipoc + 3 and s.status == "running", 10.0)
+
+
+def test_sigterm_publishes_a_final_stopped_state_and_exits_0(adapter):
+    a = adapter("--mode", "realtime")
+    a.log.wait(lambda s: s.ipoc >= a.first.ipoc + 5, 10.0)
+    assert a.end() == 0
+    final = a.log.wait(lambda s: s.status == "stopped", 5.0)
+    assert final.stop_reason == "shutdown: SIGTERM"
+    assert final.ipoc == a.log.states[-1].ipoc
+
+
+def test_status_command_reports_counters_and_timing(adapter):
+    a = adapter("--mode", "realtime")
+    a.log.wait(lambda s: s.ipoc >= a.first.ipoc + 10, 10.0)
+    reply = a.command("status")
+    assert reply.ok and reply.data["mode"] == "realtime"
+    assert reply.data["start_lag_us"]["n"] >= 10
+    assert tuple(reply.data["config"]["start_pose_mm_deg"]) == DEFAULT_START_POSE_MM_DEG
+    bad = a.command("dance")
+    assert not bad.ok and "unknown command" in bad.message
