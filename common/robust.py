@@ -76,7 +76,7 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class LineFit:
     """Result of :func:`fit_lines` for m lines fitted to k samples (arrays are read-only).
 
