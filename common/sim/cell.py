@@ -73,7 +73,7 @@ class SimCellConfig:
     intrinsics: Intrinsics = field(default_factory=Intrinsics)
     camera_height_mm: float = 260.0
     camera_inset_mm: tuple[float, float] = (150.0, 100.0)
-    camera_aim_mm: tuple[float, float] = (6.0, 4.0)
+    camera_aim_mm: tuple[float, float] = (18.0, 10.0)
     camera_rolls_deg: tuple[float, float, float, float] = (12.0, -8.0, 20.0, -15.0)
     dark_level: float = 35.0
     bright_level: float = 170.0
