@@ -1,0 +1,408 @@
+"""The corner extractor: the corner of the sunroof opening as the intersection of its two
+straight edges (paper, section 4: "the corners were identified as the intersection points of
+the monitored edges").
+
+Method (pure numpy + cv2, no I/O):
+
+1. Edge pixels with gradient directions, then straight-line hypotheses from a gradient-restricted
+   Hough transform (:mod:`common.vision.edges`). Sparks and glare add lines; they are kept.
+2. Every pair of lines is tested as a corner: not parallel, intersecting inside the window, each
+   line's support lying on *one* side of the intersection (a ray from the corner, possibly with
+   a gap where the tip is rounded), and the two gradients agreeing that the wedge between the
+   rays is darker (or brighter) than its surroundings. Pairs are scored by
+   ``min(support_1, support_2) * sin(angle)``; a runner-up within ``ambiguity_ratio`` of the best
+   at another place makes the result invalid ("ambiguous").
+3. Each ray of the best pair is re-localised to sub-pixel accuracy along its normal
+   (:mod:`common.vision.subpixel`), leaving out the rounded tip (found from the residuals of a
+   fit to the outer half of the ray) and the part where the profile would see the other edge;
+   a robust (Tukey) TLS line is fitted; the lines are intersected; this is done twice.
+
+The whole frame is searched coarse-to-fine: the pair is found on an image reduced by
+``full_frame_scale`` and refined at full resolution in a window around it.
+
+Never guesses: anything that is not clearly one corner returns ``valid=False`` with a short
+machine-friendly ``reason``: "no-edges", "one-edge", "edges-parallel", "outside-window",
+"no-corner" (lines that do not form a corner), "ambiguous", "low-contrast", "few-points".
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+
+import cv2
+import numpy as np
+
+from common.vision.edges import EdgePoints, Line, detect_lines, edge_points
+from common.vision.subpixel import (
+    EdgeSamples,
+    intersect_lines,
+    robust_line_fit,
+    sample_edge,
+    tangent_at_corner,
+)
+
+POLARITIES = ("any", "dark", "bright")
+NAN = float("nan")
+
+
+@dataclass(frozen=True)
+class ExtractorParams:
+    """Settings of :func:`extract_corner` (px at full resolution, grey levels 0..255, degrees).
+
+    ``polarity``: "dark" if the wedge of the corner (the opening) is darker than its
+    surroundings, "bright" if brighter, "any" to accept either.
+    """
+
+    polarity: str = "any"
+    edge_model: str = "line"
+    smooth_sigma_px: float = 1.0
+    canny_low: float = 20.0
+    canny_high: float = 50.0
+    theta_step_deg: float = 2.0
+    rho_step_px: float = 1.5
+    spread_bins: int = 2
+    inlier_px: float = 1.5
+    max_normal_dev_deg: float = 15.0
+    min_support_px: int = 24
+    max_lines: int = 8
+    min_corner_angle_deg: float = 20.0
+    min_one_side_fraction: float = 0.85
+    max_tip_gap_px: float = 130.0
+    ambiguity_ratio: float = 0.6
+    profile_half_width_px: float = 6.0
+    max_ray_px: float = 240.0
+    tip_margin_px: float = 4.0
+    min_contrast: float = 12.0
+    min_edge_samples: int = 15
+    full_frame_scale: int = 4
+    refine_window_px: int = 320
+
+    def __post_init__(self) -> None:
+        if self.polarity not in POLARITIES:
+            raise ValueError(f"polarity must be one of {POLARITIES}, got {self.polarity!r}")
+        if self.edge_model not in ("line", "quadratic"):
+            raise ValueError(f"edge_model must be 'line' or 'quadratic', got {self.edge_model!r}")
+        positive = ("smooth_sigma_px", "canny_low", "canny_high", "theta_step_deg",
+                    "rho_step_px", "inlier_px", "profile_half_width_px", "max_ray_px",
+                    "min_contrast")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ExtractorParams.{name} must be > 0, got {getattr(self, name)}")
+        if self.canny_low > self.canny_high:
+            raise ValueError("ExtractorParams.canny_low must not exceed canny_high")
+        if not 0 < self.min_corner_angle_deg < 90:
+            raise ValueError("ExtractorParams.min_corner_angle_deg must be in (0, 90) degrees")
+        if self.full_frame_scale < 1 or self.refine_window_px < 32 or self.min_support_px < 4:
+            raise ValueError("ExtractorParams: need full_frame_scale >= 1, refine_window_px >= 32"
+                             " and min_support_px >= 4")
+
+    def coarse(self) -> ExtractorParams:
+        """The same settings for an image reduced by ``full_frame_scale``."""
+        f = self.full_frame_scale
+        return replace(self, smooth_sigma_px=min(self.smooth_sigma_px, 0.7),
+                       min_support_px=max(6, self.min_support_px // f),
+                       max_tip_gap_px=self.max_tip_gap_px / f)
+
+
+@dataclass(frozen=True)
+class CornerResult:
+    """One corner measurement, full-image px (NaN when invalid).
+
+    ``quality`` in [0, 1] is the geometric mean of four scores: contrast (step / 60 grey
+    levels), fit residual (``1 / (1 + (rms / 0.25 px)^2)``), support (samples / 60) and angle
+    (``sin(angle) / sin 45 deg``), each clipped to [0, 1]. Diagnostics: ``edge_angles_deg`` the
+    directions of the two rays from the corner (atan2 in image axes), ``residuals_px`` RMS
+    residual of each edge fit, ``n_points`` sub-pixel samples used per edge, ``contrast`` the
+    median grey-level step, ``polarity`` "dark"/"bright" (the wedge vs its surroundings),
+    ``search`` "window" or "full" (set by the tracker or the whole-frame path).
+    """
+
+    x: float
+    y: float
+    valid: bool
+    quality: float
+    reason: str
+    edge_angles_deg: tuple[float, float] = (NAN, NAN)
+    residuals_px: tuple[float, float] = (NAN, NAN)
+    n_points: tuple[int, int] = (0, 0)
+    contrast: float = NAN
+    polarity: str = ""
+    search: str = ""
+
+    @classmethod
+    def invalid(cls, reason: str, **diagnostics: object) -> CornerResult:
+        """An invalid result: NaN position, quality 0, the reason."""
+        return cls(x=NAN, y=NAN, valid=False, quality=0.0, reason=reason, **diagnostics)
+
+    @property
+    def corner_px(self) -> np.ndarray:
+        """``[x, y]`` (2,) px."""
+        return np.array([self.x, self.y])
+
+    def to_dict(self) -> dict[str, object]:
+        """Plain dict (tuples become lists; NaN stays NaN: the caller decides how to write it)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+@dataclass(frozen=True)
+class _Ray:
+    """A line seen from a corner: ``direction`` (2,) away from the corner, supporting points
+    start ``gap_px`` from it and reach ``far_px``; ``support`` points on that side."""
+
+    line: Line
+    direction: np.ndarray
+    gap_px: float
+    far_px: float
+    support: int
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    corner: np.ndarray
+    rays: tuple[_Ray, _Ray]
+    score: float
+    polarity: str
+
+
+@dataclass(frozen=True)
+class _Refined:
+    corner: np.ndarray
+    directions: tuple[np.ndarray, np.ndarray]
+    rms_px: tuple[float, float]
+    n_points: tuple[int, int]
+    contrast: float
+
+
+def _as_ray(line: Line, corner: np.ndarray, p: ExtractorParams) -> _Ray | None:
+    """The line as a ray from ``corner``, or None if its support lies on both sides of it or
+    starts too far from it."""
+    t = (line.inliers - corner) @ line.direction
+    frac_pos = float(np.mean(t > 0))
+    if max(frac_pos, 1.0 - frac_pos) < p.min_one_side_fraction:
+        return None
+    sign = 1.0 if frac_pos >= 0.5 else -1.0
+    on = sign * t
+    on = on[on > 0]
+    if on.size < 2 or on.min() > p.max_tip_gap_px:
+        return None
+    return _Ray(line, sign * line.direction, float(on.min()), float(on.max()), int(on.size))
+
+
+def _wedge_polarity(r1: _Ray, r2: _Ray) -> str:
+    """"dark" if both gradients point out of the wedge between the rays (its inside is darker),
+    "bright" if both point into it, "" if they disagree (not one region's boundary)."""
+    s1 = np.dot(r1.line.normal, r2.direction)
+    s2 = np.dot(r2.line.normal, r1.direction)
+    if s1 < 0 and s2 < 0:
+        return "dark"
+    if s1 > 0 and s2 > 0:
+        return "bright"
+    return ""
+
+
+def _pair(l1: Line, l2: Line, shape_hw: tuple[int, int], p: ExtractorParams) -> _Candidate | str:
+    """The corner formed by two lines, or the reason they do not form one."""
+    cos_angle = abs(float(np.dot(l1.direction, l2.direction)))
+    if cos_angle > math.cos(math.radians(p.min_corner_angle_deg)):
+        return "edges-parallel"
+    corner = intersect_lines(l1.point, l1.direction, l2.point, l2.direction)
+    h, w = shape_hw
+    if corner is None:
+        return "edges-parallel"
+    if not (0 <= corner[0] <= w - 1 and 0 <= corner[1] <= h - 1):
+        return "outside-window"
+    r1, r2 = _as_ray(l1, corner, p), _as_ray(l2, corner, p)
+    if r1 is None or r2 is None:
+        return "no-corner"
+    polarity = _wedge_polarity(r1, r2)
+    if not polarity or (p.polarity != "any" and polarity != p.polarity):
+        return "no-corner"
+    score = min(r1.support, r2.support) * math.sqrt(1.0 - cos_angle**2)
+    return _Candidate(corner, (r1, r2), score, polarity)
+
+
+def _reason_without_pair(reasons: list[str]) -> str:
+    if reasons and all(r == "edges-parallel" for r in reasons):
+        return "edges-parallel"
+    return "outside-window" if "outside-window" in reasons else "no-corner"
+
+
+def find_candidate(image: np.ndarray, p: ExtractorParams) -> _Candidate | str:
+    """Best corner hypothesis in ``image`` (H, W) uint8 (pixel accuracy), or a reason."""
+    pts: EdgePoints = edge_points(image, smooth_sigma_px=p.smooth_sigma_px,
+                                  canny_low=p.canny_low, canny_high=p.canny_high)
+    lines = detect_lines(pts, image.shape[:2], theta_step_deg=p.theta_step_deg,
+                         rho_step_px=p.rho_step_px, spread_bins=p.spread_bins,
+                         inlier_px=p.inlier_px, max_normal_dev_deg=p.max_normal_dev_deg,
+                         min_support=p.min_support_px, max_lines=p.max_lines)
+    if len(lines) < 2:
+        return "one-edge" if lines else "no-edges"
+    cands, reasons = [], []
+    for i in range(len(lines)):
+        for j in range(i + 1, len(lines)):
+            out = _pair(lines[i], lines[j], image.shape[:2], p)
+            (cands if isinstance(out, _Candidate) else reasons).append(out)
+    if not cands:
+        return _reason_without_pair(reasons)
+    cands.sort(key=lambda c: -c.score)
+    best = cands[0]
+    for other in cands[1:]:
+        if (other.score >= p.ambiguity_ratio * best.score
+                and np.linalg.norm(other.corner - best.corner) > 3.0 * p.inlier_px):
+            return "ambiguous"
+    return best
+
+
+def _tip_start_px(s: EdgeSamples, t0_px: float, p: ExtractorParams) -> float:
+    """Where the straight part of the ray starts: beyond the last sample of the inner half that
+    deviates from a line fitted to the outer half (the rounded tip), plus a margin."""
+    t_mid = float(s.t_px[len(s.t_px) // 2])  # t_px is increasing
+    outer = s.t_px >= t_mid
+    if outer.sum() < 4:
+        return t0_px
+    fit = robust_line_fit(s.xy[outer])
+    r = (s.xy - fit.point) @ np.array([-fit.direction[1], fit.direction[0]])
+    thr = max(4.0 * fit.rms_px, 0.08)
+    bad = (np.abs(r) > thr) & (s.t_px < t_mid)
+    if not bad.any():
+        return t0_px
+    return float(s.t_px[bad].max()) + p.tip_margin_px
+
+
+def _start_px(ray_dir: np.ndarray, other_dir: np.ndarray, p: ExtractorParams) -> float:
+    """Distance from the corner beyond which a profile of half-width h across this ray stays
+    clear of the other edge: ``t0 = (h + 1 + h |cos a|) / sin a``, ``a`` the corner angle."""
+    hw = p.profile_half_width_px
+    cos_a = abs(float(np.dot(ray_dir, other_dir)))
+    return (hw + 1.0 + hw * cos_a) / math.sqrt(max(1.0 - cos_a**2, 1e-12))
+
+
+def _fit_ray(img: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray, normal: np.ndarray,
+             t_px: np.ndarray, p: ExtractorParams, *, find_tip: bool):
+    """Sub-pixel samples at ``t_px`` along one ray (the rounded tip left out if ``find_tip``)
+    and their robust line; None if fewer than ``min_edge_samples`` remain."""
+    s = sample_edge(img, corner, ray_dir, normal, t_px, half_width_px=p.profile_half_width_px,
+                    step_px=1.0, min_contrast=p.min_contrast)
+    if find_tip and len(s.t_px) >= p.min_edge_samples:
+        keep = s.t_px >= _tip_start_px(s, float(t_px[0]), p)
+        s = EdgeSamples(s.xy[keep], s.t_px[keep], s.contrast[keep])
+    if len(s.t_px) < p.min_edge_samples:
+        return None
+    return s, robust_line_fit(s.xy)
+
+
+def _refine(img: np.ndarray, cand: _Candidate, p: ExtractorParams) -> _Refined | str:
+    """Sub-pixel localisation of both rays and their intersection, in two passes: the first
+    from the Hough lines finds the straight parts, the second re-samples them around the
+    refined lines."""
+    corner = cand.corner
+    dirs = [r.direction for r in cand.rays]
+    normals = [r.line.normal for r in cand.rays]
+    t = [np.arange(_start_px(dirs[k], dirs[1 - k], p),
+                   min(cand.rays[k].far_px + 2.0, p.max_ray_px)) for k in range(2)]
+    for find_tip in (True, False):
+        out = [_fit_ray(img, corner, dirs[k], normals[k], t[k], p, find_tip=find_tip)
+               for k in range(2)]
+        if out[0] is None or out[1] is None:
+            return "few-points"
+        (s1, f1), (s2, f2) = out
+        degree = 2 if p.edge_model == "quadratic" else 1
+        (q1, e1), (q2, e2) = (tangent_at_corner(f, s.xy, corner, degree)
+                              for f, s in ((f1, s1), (f2, s2)))
+        corner = intersect_lines(q1, e1, q2, e2)
+        if corner is None:
+            return "edges-parallel"
+        dirs = [f.direction if np.dot(f.direction, d) > 0 else -f.direction
+                for f, d in zip((f1, f2), dirs, strict=True)]
+        normals = [np.array([-d[1], d[0]]) * np.sign(np.dot([-d[1], d[0]], n))
+                   for d, n in zip(dirs, normals, strict=True)]
+        t = [np.arange(s.t_px[0], s.t_px[-1] + 1.0) for s in (s1, s2)]
+    contrast = float(np.median(np.concatenate([s1.contrast, s2.contrast])))
+    return _Refined(corner, (dirs[0], dirs[1]), (f1.rms_px, f2.rms_px),
+                    (len(s1.t_px), len(s2.t_px)), contrast)
+
+
+def _quality(r: _Refined) -> float:
+    """Geometric mean of the contrast, residual, support and angle scores (see CornerResult)."""
+    sin_a = abs(float(np.cross(r.directions[0], r.directions[1])))
+    scores = (min(r.contrast / 60.0, 1.0),
+              1.0 / (1.0 + (max(r.rms_px) / 0.25) ** 2),
+              min(min(r.n_points) / 60.0, 1.0),
+              min(sin_a / math.sin(math.radians(45.0)), 1.0))
+    return float(np.prod(scores) ** 0.25)
+
+
+def _check_image(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim != 2 or img.dtype != np.uint8:
+        raise ValueError(f"image must be a 2-D uint8 grey-level array, got shape {img.shape} "
+                         f"dtype {img.dtype}; convert colour images with cv2.cvtColor first")
+    if min(img.shape) < 16:
+        raise ValueError(f"image is too small for corner extraction: {img.shape}")
+    return img
+
+
+def clip_window(window: tuple[int, int, int, int], shape_hw: tuple[int, int]) -> tuple[int,
+                                                                                     int, int,
+                                                                                     int]:
+    """``(x0, y0, w, h)`` clipped to the image; ValueError if less than 16x16 px remains."""
+    x0, y0, w, h = (round(float(v)) for v in window)
+    H, W = shape_hw
+    x1, y1 = min(x0 + w, W), min(y0 + h, H)
+    x0, y0 = max(x0, 0), max(y0, 0)
+    if x1 - x0 < 16 or y1 - y0 < 16:
+        raise ValueError(f"window {tuple(window)} leaves less than 16x16 px inside the "
+                         f"{W}x{H} image; give (x0, y0, w, h) in px overlapping the image")
+    return x0, y0, x1 - x0, y1 - y0
+
+
+def _extract_in_window(img: np.ndarray, window: tuple[int, int, int, int],
+                       p: ExtractorParams, search: str) -> CornerResult:
+    x0, y0, w, h = clip_window(window, img.shape)
+    crop = img[y0:y0 + h, x0:x0 + w]
+    cand = find_candidate(crop, p)
+    if isinstance(cand, str):
+        return CornerResult.invalid(cand, search=search)
+    ref = _refine(crop.astype(np.float32), cand, p)
+    if isinstance(ref, str):
+        return CornerResult.invalid(ref, search=search)
+    diag = dict(edge_angles_deg=tuple(float(np.degrees(np.arctan2(d[1], d[0])))
+                                      for d in ref.directions),
+                residuals_px=ref.rms_px, n_points=ref.n_points, contrast=ref.contrast,
+                polarity=cand.polarity, search=search)
+    if ref.contrast < p.min_contrast:
+        return CornerResult.invalid("low-contrast", **diag)
+    if not (0 <= ref.corner[0] <= w - 1 and 0 <= ref.corner[1] <= h - 1):
+        return CornerResult.invalid("outside-window", **diag)
+    return CornerResult(x=float(ref.corner[0] + x0), y=float(ref.corner[1] + y0), valid=True,
+                        quality=_quality(ref), reason="", **diag)
+
+
+def _extract_full(img: np.ndarray, p: ExtractorParams) -> CornerResult:
+    """Coarse pair on the reduced image, then the window path at full resolution around it."""
+    f = p.full_frame_scale
+    H, W = img.shape
+    small = img if f == 1 else cv2.resize(img, (W // f, H // f), interpolation=cv2.INTER_AREA)
+    cand = find_candidate(small, p.coarse() if f > 1 else p)
+    if isinstance(cand, str):
+        return CornerResult.invalid(cand, search="full")
+    cx, cy = (cand.corner + 0.5) * f - 0.5
+    half = p.refine_window_px // 2
+    window = (int(cx) - half, int(cy) - half, p.refine_window_px, p.refine_window_px)
+    return _extract_in_window(img, window, p, "full")
+
+
+def extract_corner(image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
+                   params: ExtractorParams | None = None) -> CornerResult:
+    """The corner in ``image`` (H, W) uint8 as the intersection of its two straight edges.
+
+    ``window`` ``(x0, y0, w, h)`` px restricts the search (clipped to the image); without it
+    the whole frame is searched coarse-to-fine. The result is in full-image px; see the module
+    docstring for the method and the reasons of invalid results.
+    """
+    img = _check_image(image)
+    p = params or ExtractorParams()
+    if window is None:
+        return _extract_full(img, p)
+    return _extract_in_window(img, window, p, "window")
