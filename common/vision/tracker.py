@@ -1,0 +1,104 @@
+"""Corner tracking: search a window around the last corner (or a prediction), fall back to the
+whole frame when lost, and refuse implausible jumps (paper section 4: the lamp "distracts the
+corner tracker"; the tracker must say so rather than follow the glare).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.vision.corners import CornerResult, ExtractorParams, extract_corner
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    """Settings of :class:`CornerTracker` (px).
+
+    ``window_px`` (w, h) of the search window centred on the anchor (the prediction, else the
+    last valid corner): the rounded tip of the sunroof spans ~80 px, so the window must hold
+    the straight edges beyond it. ``max_jump_px``: a corner farther than this from the anchor is
+    invalid ("jump"). ``max_misses``: after this many invalid frames in a row the tracker is
+    lost and forgets its anchor (the next frame is searched whole with no jump test).
+    """
+
+    window_px: tuple[int, int] = (320, 320)
+    max_jump_px: float = 25.0
+    max_misses: int = 10
+    extractor: ExtractorParams = field(default_factory=ExtractorParams)
+
+    def __post_init__(self) -> None:
+        if len(self.window_px) != 2 or min(self.window_px) < 32:
+            raise ValueError(f"window_px must be (w, h) with both >= 32 px, got {self.window_px}")
+        if not self.max_jump_px > 0:
+            raise ValueError(f"max_jump_px must be > 0 px, got {self.max_jump_px}")
+        if self.max_misses < 1:
+            raise ValueError(f"max_misses must be >= 1, got {self.max_misses}")
+
+
+class CornerTracker:
+    """Stateful corner tracker for one camera.
+
+    ``update(image, predicted_px)`` returns a :class:`CornerResult` whose ``search`` says
+    whether the window ("window") or the whole frame ("full") produced it. Counters:
+    ``n_window``, ``n_full`` (searches made), ``n_jumps`` (results rejected as jumps).
+    """
+
+    def __init__(self, params: TrackerParams | None = None) -> None:
+        self.params = params or TrackerParams()
+        self.last_valid_px: np.ndarray | None = None
+        self.misses = 0
+        self.n_window = 0
+        self.n_full = 0
+        self.n_jumps = 0
+
+    @property
+    def lost(self) -> bool:
+        """True when there is no anchor to search around (start, or too many misses)."""
+        return self.last_valid_px is None
+
+    def reset(self) -> None:
+        """Forget the last corner (the next update searches the whole frame)."""
+        self.last_valid_px = None
+        self.misses = 0
+
+    def _window(self, anchor_px: np.ndarray) -> tuple[int, int, int, int]:
+        w, h = self.params.window_px
+        return (round(anchor_px[0] - w / 2), round(anchor_px[1] - h / 2), w, h)
+
+    def _search(self, image: np.ndarray, anchor: np.ndarray | None) -> CornerResult:
+        ex = self.params.extractor
+        if anchor is not None:
+            H, W = image.shape[:2]
+            if -W < anchor[0] < 2 * W and -H < anchor[1] < 2 * H:
+                self.n_window += 1
+                try:
+                    res = extract_corner(image, window=self._window(anchor), params=ex)
+                except ValueError:  # the window fell off the image: search it whole
+                    res = CornerResult.invalid("outside-window")
+                if res.valid:
+                    return res
+        self.n_full += 1
+        return extract_corner(image, params=ex)
+
+    def update(self, image: np.ndarray, predicted_px: np.ndarray | None = None) -> CornerResult:
+        """Track the corner in ``image`` (H, W) uint8; ``predicted_px`` (2,) optional px."""
+        anchor = self.last_valid_px if predicted_px is None else np.asarray(predicted_px, float)
+        if anchor is not None and (anchor.shape != (2,) or not np.all(np.isfinite(anchor))):
+            raise ValueError(f"predicted_px must be 2 finite px values, got {predicted_px!r}")
+        res = self._search(image, anchor)
+        if res.valid and anchor is not None:
+            jump = math.hypot(res.x - anchor[0], res.y - anchor[1])
+            if jump > self.params.max_jump_px:
+                self.n_jumps += 1
+                res = CornerResult.invalid("jump", search=res.search)
+        if res.valid:
+            self.last_valid_px = res.corner_px
+            self.misses = 0
+        else:
+            self.misses += 1
+            if self.misses >= self.params.max_misses:
+                self.reset()
+        return res
