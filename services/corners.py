@@ -3,9 +3,9 @@ image files.
 
 One result per file, in order. With ``--json`` one JSON object per line: ``file``, ``x``,
 ``y`` (px, null when invalid), ``valid``, ``quality``, ``reason`` and the extractor's
-diagnostics. A file that cannot be read as an image gives a line with ``valid: false`` and
-``reason: "unreadable"`` and an ``error`` saying why; the other files still run. Exit status 0 if every file was read,
-1 if some could not be.
+diagnostics. A file that cannot be read as an image gives a line with ``valid: false``,
+``reason: "unreadable"`` and an ``error`` saying why; the other files still run. Exit status
+0 if every file was read, 1 if some could not be.
 """
 
 from __future__ import annotations
