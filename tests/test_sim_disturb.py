@@ -99,3 +99,17 @@ def test_config_is_validated():
     assert DisturbanceConfig.from_mapping({"lamp_frames": [3, 9]}).lamp_frames == (3, 9)
     with pytest.raises(ValueError, match="unknown disturbance"):
         sample_disturbance("smoke", np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_disturbed_roi_render_equals_disturbed_full_render(cell, kind):
+    # the roi cuts through the disturbance: painting must not depend on the patch origin
+    active = Disturber(ALWAYS[kind], seed=7).next_frame(3)
+    x0, y0, w, h = _window(cell, 3, half=40)
+    full = cell.render(3, rng=np.random.default_rng(1), disturbances=active).image
+    part = cell.render(3, rng=np.random.default_rng(1), disturbances=active,
+                       roi=(x0, y0, w, h)).image
+    d = np.abs(full[y0:y0 + h, x0:x0 + w].astype(int) - part[y0:y0 + h, x0:x0 + w])
+    assert d.max() <= 1
+    assert np.array_equal(full, cell.render(3, rng=np.random.default_rng(1),
+                                            disturbances=active).image)

@@ -47,6 +47,19 @@ class Patch:
     edge_dirs_px: np.ndarray
     step_px: float = 1.0
 
+    def crop(self, radiance: np.ndarray, lo: np.ndarray, hi: np.ndarray
+             ) -> tuple[np.ndarray, Patch] | None:
+        """The part of ``radiance`` (a view) and of the patch inside the box ``lo..hi`` (px,
+        relative to the corner), or None when the box misses the patch: painting only there
+        keeps a disturbance's cost proportional to its size."""
+        u0, v0, s = float(self.du[0, 0]), float(self.dv[0, 0]), self.step_px
+        i0, i1 = max(int(np.ceil((lo[0] - u0) / s)), 0), int(np.floor((hi[0] - u0) / s)) + 1
+        j0, j1 = max(int(np.ceil((lo[1] - v0) / s)), 0), int(np.floor((hi[1] - v0) / s)) + 1
+        if i1 <= i0 or j1 <= j0 or i0 >= self.du.shape[1] or j0 >= self.dv.shape[0]:
+            return None
+        sub = Patch(self.du[:, i0:i1], self.dv[j0:j1], self.edge_dirs_px, self.step_px)
+        return radiance[j0:j1, i0:i1], sub
+
 
 @dataclass(frozen=True)
 class Lamp:
@@ -62,6 +75,12 @@ class Lamp:
 
     def paint(self, radiance: np.ndarray, p: Patch) -> None:
         """``I += peak * inside(ellipse) + halo_peak * exp(-d^2 / (2 sigma^2))`` in place."""
+        reach = max(*self.semi_axes_px, 3.5 * self.halo_sigma_px) + 2.0 * p.step_px
+        cropped = p.crop(radiance, np.subtract(self.center_px, reach),
+                         np.add(self.center_px, reach))
+        if cropped is None:
+            return
+        radiance, p = cropped
         x, y = p.du - self.center_px[0], p.dv - self.center_px[1]
         c, s = np.cos(self.angle_rad), np.sin(self.angle_rad)
         xr, yr = (c * x + s * y) / self.semi_axes_px[0], (-s * x + c * y) / self.semi_axes_px[1]
@@ -81,12 +100,19 @@ class Sparks:
 
     def paint(self, radiance: np.ndarray, p: Patch) -> None:
         """Distance to each segment ``d = |p - a - t (b - a)|``, ``t`` clipped to [0, 1]."""
+        step = max(p.step_px, 1.0)
         for x0, y0, x1, y1 in self.segments_px:
+            reach = 0.5 * self.width_px + 2.0 * step
+            cropped = p.crop(radiance, np.array([min(x0, x1), min(y0, y1)]) - reach,
+                             np.array([max(x0, x1), max(y0, y1)]) + reach)
+            if cropped is None:
+                continue
+            out, q = cropped
             ex, ey = x1 - x0, y1 - y0
-            px, py = p.du - x0, p.dv - y0
+            px, py = q.du - x0, q.dv - y0
             t = np.clip((px * ex + py * ey) / max(ex * ex + ey * ey, 1e-9), 0.0, 1.0)
             d = np.hypot(px - t * ex, py - t * ey)
-            radiance += self.peak * ramp(d - 0.5 * self.width_px, max(p.step_px, 1.0))
+            out += self.peak * ramp(d - 0.5 * self.width_px, step)
 
 
 @dataclass(frozen=True)
@@ -108,7 +134,15 @@ class Reflection:
 
     def paint(self, radiance: np.ndarray, p: Patch) -> None:
         """``I += peak * exp(-(n.d - offset)^2 / 2 sigma^2) * window(e.d)`` in place."""
-        ex, ey = p.edge_dirs_px[self.edge]
+        e = p.edge_dirs_px[self.edge]
+        n = np.array([-e[1], e[0]])
+        ends = [e * t + n * self.offset_px for t in (self.start_px, self.start_px + self.length_px)]
+        reach = 4.0 * self.sigma_px + 2.0 * p.step_px
+        cropped = p.crop(radiance, np.minimum(*ends) - reach, np.maximum(*ends) + reach)
+        if cropped is None:
+            return
+        radiance, p = cropped
+        ex, ey = e
         along = p.du * ex + p.dv * ey - self.start_px
         across = -p.du * ey + p.dv * ex - self.offset_px
         window = np.clip(np.minimum(along, self.length_px - along) / 6.0, 0.0, 1.0)
@@ -131,6 +165,10 @@ class Occlusion:
     def paint(self, radiance: np.ndarray, p: Patch) -> None:
         """``sd = max_i n_i.(x - v_i)`` over the sides; ``I += (level - I) * coverage``."""
         v = np.asarray(self.vertices_px, dtype=float)
+        cropped = p.crop(radiance, v.min(axis=0) - 2 * p.step_px, v.max(axis=0) + 2 * p.step_px)
+        if cropped is None:
+            return
+        radiance, p = cropped
         centre = v.mean(axis=0)
         sd = None
         for a, b in zip(v, np.roll(v, -1, axis=0), strict=True):

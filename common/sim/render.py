@@ -114,8 +114,9 @@ def _paint(radiance: np.ndarray, view: CameraView, x0: int, y0: int, step: int,
     if not disturbances:
         return
     h, w = radiance.shape
-    du = (x0 + step * np.arange(w, dtype=np.float32) - view.corner_px[0])[None, :]
-    dv = (y0 + step * np.arange(h, dtype=np.float32) - view.corner_px[1])[:, None]
+    du = step * np.arange(w, dtype=np.float32) + np.float32(x0 - view.corner_px[0])
+    dv = step * np.arange(h, dtype=np.float32) + np.float32(y0 - view.corner_px[1])
+    du, dv = du[None, :], dv[:, None]
     patch = Patch(du=du, dv=dv, edge_dirs_px=view.edge_dirs_px, step_px=float(step))
     for d in disturbances:
         d.paint(radiance, patch)
