@@ -230,11 +230,15 @@ def _anchors(r: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     With repeated r (several frames per pose) each distinct r contributes the median of its
     frames, which keeps the number of pairs at ``U(U-1)/2`` for U distinct poses.
     """
-    ru = np.unique(r)
+    order = np.argsort(r, kind="stable")
+    rs, Fs = r[order], F[order]
+    ru, start, counts = np.unique(rs, return_index=True, return_counts=True)
     if ru.size == r.size:
-        order = np.argsort(r, kind="stable")
-        return r[order], F[order]
-    return ru, np.stack([_nanmedian0(F[r == v]) for v in ru])
+        return rs, Fs
+    group = np.repeat(np.arange(ru.size), counts)
+    block = np.full((counts.max(), ru.size, F.shape[1]), np.nan)   # (frame, pose, line)
+    block[np.arange(r.size) - start[group], group] = Fs
+    return ru, _nanmedian0(block)
 
 
 def _pad(blocks: list[np.ndarray], rows: int) -> np.ndarray:
