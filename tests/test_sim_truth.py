@@ -171,3 +171,14 @@ def test_config_from_mapping_validates_keys_and_values():
     with pytest.raises(ConfigError, match="corner_radius_mm"):
         SimCellConfig.from_mapping({"geometry": {"corner_radius_mm": 500}})
     assert replace(cfg, polarity="dark").polarity == "dark"
+
+
+def test_corners_stay_inside_the_image_over_the_training_range(cell):
+    # the paper trained 20 mm on x, y, z and 5 deg on a, b, c (section 4)
+    w, h = cell.image_size
+    for j, reach in enumerate([20.0, 20.0, 20.0, 5.0, 5.0, 5.0]):
+        for sign in (-1.0, 1.0):
+            delta = np.zeros(6)
+            delta[j] = sign * reach
+            c = cell.true_corners_px(add_correction(cell.nominal_tool_pose_mm_deg, delta))
+            assert np.all(c >= 80) and np.all(c[:, 0] <= w - 80) and np.all(c[:, 1] <= h - 80)

@@ -28,7 +28,7 @@ The intrinsics and mountings are known only to this module: the servo is uncalib
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -49,6 +49,7 @@ from common.sim.render import (
     NOISE_PAD_PX,
     CameraView,
     Look,
+    Scene,
     clip_roi,
     render_image,
     vignetting_gain,
@@ -95,11 +96,11 @@ class SimCellConfig:
         """From a TOML table (nested tables for geometry, intrinsics, look); ConfigError."""
         return dataclass_from_mapping(cls, mapping, "sim")
 
-    def scene_look(self) -> Look:
-        """``look`` with the opening/roof levels set by the polarity."""
+    def scene(self) -> Scene:
+        """The opening with its and the roof's radiance, by the polarity."""
         dark = self.polarity == "dark"
-        return replace(self.look, opening_level=self.dark_level if dark else self.bright_level,
-                       roof_level=self.bright_level if dark else self.dark_level)
+        return Scene(self.geometry, opening_level=self.dark_level if dark else self.bright_level,
+                     roof_level=self.bright_level if dark else self.dark_level)
 
 
 @dataclass(frozen=True)
@@ -150,7 +151,7 @@ class SimCell:
     def __init__(self, config: SimCellConfig | None = None) -> None:
         self.config = config or SimCellConfig()
         self.cameras = _camera_mounts(self.config)
-        self._look = self.config.scene_look()
+        self._scene = self.config.scene()
         self._T_car_tool_nominal = invert(matrix_from_pose(self.config.nominal_car_pose_mm_deg)) \
             @ matrix_from_pose(self.config.nominal_tool_pose_mm_deg)
         self._maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -259,7 +260,7 @@ class SimCell:
     def _camera_maps(self, camera: int) -> tuple[np.ndarray, np.ndarray]:
         if camera not in self._maps:
             rays = undistortion_map(self.cameras[camera - 1].intrinsics)
-            self._maps[camera] = (rays, vignetting_gain(rays, self._look.vignetting))
+            self._maps[camera] = (rays, vignetting_gain(rays, self.config.look.vignetting))
         return self._maps[camera]
 
     def _noise_tile(self) -> np.ndarray:
@@ -301,7 +302,7 @@ class SimCell:
         view = self.camera_view(camera, tool_pose_mm_deg, car_pose)
         active = tuple(disturbances or ())
         box = None if roi is None else clip_roi(roi, *self.image_size)
-        image = render_image(view, self.config.geometry, self._look,
+        image = render_image(view, self._scene, self.config.look,
                              rng if rng is not None else np.random.default_rng(0), active, box)
         kinds = tuple(k for k in KINDS if any(d.kind == k for d in active))
         return Frame(camera=camera, image=image, corner_px=view.corner_px, disturbances=kinds,

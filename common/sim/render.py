@@ -38,15 +38,24 @@ NOISE_PAD_PX = 128
 
 
 @dataclass(frozen=True)
-class Look:
-    """Radiance of the scene in grey levels, and the optics and sensor.
+class Scene:
+    """What is in front of the cameras: the opening and the radiances (grey levels) of the
+    opening and of the roof around it (the polarity decides which is darker)."""
 
-    ``shading_per_m``: relative change of the roof and opening levels per metre along CAR X
-    (paint and light are never perfectly uniform).
+    geometry: SunroofGeometry
+    opening_level: float
+    roof_level: float
+
+
+@dataclass(frozen=True)
+class Look:
+    """Light, optics and sensor.
+
+    ``shading_per_m``: relative change of the radiance per metre along CAR X (paint and light
+    are never perfectly uniform); ``blur_sigma_px``: the optics' Gaussian blur; ``vignetting``:
+    1 is the cos^4 law; ``exposure``: a gain; noise variance ``read_noise^2 + shot_noise * I``.
     """
 
-    roof_level: float = 165.0
-    opening_level: float = 35.0
     shading_per_m: float = 0.15
     blur_sigma_px: float = 0.9
     vignetting: float = 1.0
@@ -95,14 +104,14 @@ def _opening_coverage(sd_mm: np.ndarray, step_px: float) -> np.ndarray:
     return np.clip(0.5 - sd_cells, 0.0, 1.0, out=sd_cells)
 
 
-def scene_radiance(view: CameraView, rays: np.ndarray, geometry: SunroofGeometry,
-                   look: Look, step_px: float) -> np.ndarray:
+def scene_radiance(view: CameraView, rays: np.ndarray, scene: Scene, look: Look,
+                   step_px: float) -> np.ndarray:
     """Noiseless, unblurred radiance (h, w) float32 of the roof and opening at ``rays``."""
     plane = cv2.perspectiveTransform(np.ascontiguousarray(rays), view.plane_from_ray)
     X, Y = cv2.split(plane)
-    radiance = _opening_coverage(geometry.signed_distance_mm(X, Y), step_px)
-    radiance *= look.opening_level - look.roof_level
-    radiance += look.roof_level
+    radiance = _opening_coverage(scene.geometry.signed_distance_mm(X, Y), step_px)
+    radiance *= scene.opening_level - scene.roof_level
+    radiance += scene.roof_level
     X *= look.shading_per_m * 1e-3
     X += 1.0
     radiance *= X
@@ -146,14 +155,14 @@ def _blur_margin(look: Look) -> int:
     return int(np.ceil(3.0 * look.blur_sigma_px))
 
 
-def _detail(view: CameraView, geometry: SunroofGeometry, look: Look, box: tuple[int, ...],
+def _detail(view: CameraView, scene: Scene, look: Look, box: tuple[int, ...],
             disturbances: Sequence[Disturbance], noise_xy: tuple[int, int]) -> np.ndarray:
     """Full-detail uint8 pixels of ``box = (x0, y0, w, h)`` (clipped to the image)."""
     H, W = view.gain.shape
     x0, y0, w, h = box
     m = _blur_margin(look)
     ex0, ey0, ex1, ey1 = max(x0 - m, 0), max(y0 - m, 0), min(x0 + w + m, W), min(y0 + h + m, H)
-    radiance = scene_radiance(view, view.rays[ey0:ey1, ex0:ex1], geometry, look, 1.0)
+    radiance = scene_radiance(view, view.rays[ey0:ey1, ex0:ex1], scene, look, 1.0)
     _paint(radiance, view, ex0, ey0, 1, disturbances)
     k = 2 * m + 1
     blurred = cv2.GaussianBlur(radiance, (k, k), look.blur_sigma_px,
@@ -164,12 +173,12 @@ def _detail(view: CameraView, geometry: SunroofGeometry, look: Look, box: tuple[
     return _sensor(blurred, view.gain[y0:y0 + h, x0:x0 + w], noise, look)
 
 
-def _coarse_fill(view: CameraView, geometry: SunroofGeometry, look: Look,
+def _coarse_fill(view: CameraView, scene: Scene, look: Look,
                  disturbances: Sequence[Disturbance]) -> np.ndarray:
     """The whole frame at 1/8 resolution, noiseless and unblurred, upsampled: uint8 (H, W)."""
     H, W = view.gain.shape
     s, o = COARSE_STEP_PX, COARSE_STEP_PX // 2
-    radiance = scene_radiance(view, view.rays[o::s, o::s], geometry, look, float(s))
+    radiance = scene_radiance(view, view.rays[o::s, o::s], scene, look, float(s))
     _paint(radiance, view, o, o, s, disturbances)
     radiance *= view.gain[o::s, o::s]
     radiance *= look.exposure
@@ -188,7 +197,7 @@ def clip_roi(roi: Sequence[int], width_px: int, height_px: int) -> tuple[int, in
     return x0, y0, x1 - x0, y1 - y0
 
 
-def render_image(view: CameraView, geometry: SunroofGeometry, look: Look,
+def render_image(view: CameraView, scene: Scene, look: Look,
                  rng: np.random.Generator, disturbances: Sequence[Disturbance] = (),
                  roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """The (H, W) uint8 frame; ``roi`` (already clipped) limits the full detail to a window.
@@ -199,8 +208,8 @@ def render_image(view: CameraView, geometry: SunroofGeometry, look: Look,
     H, W = view.gain.shape
     noise_xy = (int(rng.integers(0, NOISE_PAD_PX)), int(rng.integers(0, NOISE_PAD_PX)))
     if roi is None:
-        return _detail(view, geometry, look, (0, 0, W, H), disturbances, noise_xy)
-    image = _coarse_fill(view, geometry, look, disturbances)
+        return _detail(view, scene, look, (0, 0, W, H), disturbances, noise_xy)
+    image = _coarse_fill(view, scene, look, disturbances)
     x0, y0, w, h = roi
-    image[y0:y0 + h, x0:x0 + w] = _detail(view, geometry, look, roi, disturbances, noise_xy)
+    image[y0:y0 + h, x0:x0 + w] = _detail(view, scene, look, roi, disturbances, noise_xy)
     return image
