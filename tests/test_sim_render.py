@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from common.pose import matrix_from_pose
+from common.pose import add_correction, matrix_from_pose
 from common.sim import SimCell, SimCellConfig
 from common.sim.render import Look
 
@@ -28,12 +28,12 @@ def _bilinear(img, pts):
             + img[y0 + 1, x0] * (1 - fx) * fy + img[y0 + 1, x0 + 1] * fx * fy)
 
 
-def _edge_crossings_px(cell, camera, image):
+def _edge_crossings_px(cell, camera, image, tool_pose, car_pose):
     """Signed offsets (px) of the rendered 50 % level from the projected straight edges."""
     mid = 0.5 * (cell.config.dark_level + cell.config.bright_level)
     g = cell.config.geometry
-    T_car = matrix_from_pose(cell.nominal_car_pose_mm_deg)
-    T_tool = matrix_from_pose(cell.nominal_tool_pose_mm_deg)
+    T_car = matrix_from_pose(car_pose)
+    T_tool = matrix_from_pose(tool_pose)
     corner = g.corner_points_car()[camera - 1]
     offsets = []
     for d in g.edge_directions_car(camera):
@@ -50,9 +50,15 @@ def _edge_crossings_px(cell, camera, image):
     return np.array(offsets)
 
 
-@pytest.mark.parametrize("camera", [1, 3])
-def test_rendered_edges_lie_on_the_projected_straight_edges(quiet_cell, camera):
-    offsets = _edge_crossings_px(quiet_cell, camera, quiet_cell.render(camera).image)
+@pytest.mark.parametrize(("camera", "moved"), [(1, False), (3, False), (2, True), (4, True)])
+def test_rendered_edges_lie_on_the_projected_straight_edges(quiet_cell, camera, moved):
+    tool, car = quiet_cell.nominal_tool_pose_mm_deg, quiet_cell.nominal_car_pose_mm_deg
+    if moved:  # off-nominal tool over a perturbed car: distortion and perspective change
+        tool = add_correction(tool, [12.0, -8.0, 15.0, 2.0, -3.0, 1.5])
+        car = quiet_cell.perturbed_car_pose(np.random.default_rng(camera))
+    frame = quiet_cell.render(camera, tool, car)
+    np.testing.assert_allclose(frame.corner_px, quiet_cell.true_corners_px(tool, car)[camera - 1])
+    offsets = _edge_crossings_px(quiet_cell, camera, frame.image, tool, car)
     assert abs(offsets.mean()) < 0.01
     assert np.abs(offsets).max() < 0.06
 
