@@ -66,6 +66,7 @@ class Lamp:
     """A lamp's glare: a saturated ellipse with sharp edges plus a soft Gaussian halo."""
 
     kind: ClassVar[str] = "lamp"
+    layer: ClassVar[int] = 0  # on the paint; higher layers are painted later
     center_px: tuple[float, float]
     semi_axes_px: tuple[float, float]
     angle_rad: float
@@ -74,19 +75,28 @@ class Lamp:
     halo_peak: float
 
     def paint(self, radiance: np.ndarray, p: Patch) -> None:
-        """``I += peak * inside(ellipse) + halo_peak * exp(-d^2 / (2 sigma^2))`` in place."""
-        reach = max(*self.semi_axes_px, 3.5 * self.halo_sigma_px) + 2.0 * p.step_px
-        cropped = p.crop(radiance, np.subtract(self.center_px, reach),
-                         np.add(self.center_px, reach))
+        """``I += peak * inside(ellipse) + halo_peak * exp(-d^2 / (2 sigma^2))`` in place.
+
+        The halo is separable, ``exp(-dx^2 / 2s^2) exp(-dy^2 / 2s^2)``: an outer product.
+        """
+        centre = np.asarray(self.center_px)
+        cropped = p.crop(radiance, centre - 3.5 * self.halo_sigma_px,
+                         centre + 3.5 * self.halo_sigma_px)
+        if cropped is not None:
+            out, q = cropped
+            k = np.float32(-0.5 / self.halo_sigma_px ** 2)
+            gx = np.exp(k * (q.du - np.float32(centre[0])) ** 2) * np.float32(self.halo_peak)
+            out += gx * np.exp(k * (q.dv - np.float32(centre[1])) ** 2)
+        reach = max(self.semi_axes_px) + 2.0 * p.step_px
+        cropped = p.crop(radiance, centre - reach, centre + reach)
         if cropped is None:
             return
-        radiance, p = cropped
-        x, y = p.du - self.center_px[0], p.dv - self.center_px[1]
+        out, q = cropped
+        x, y = q.du - self.center_px[0], q.dv - self.center_px[1]
         c, s = np.cos(self.angle_rad), np.sin(self.angle_rad)
         xr, yr = (c * x + s * y) / self.semi_axes_px[0], (-s * x + c * y) / self.semi_axes_px[1]
         rho = np.sqrt(xr * xr + yr * yr)
-        radiance += self.peak * ramp((rho - 1.0) * min(self.semi_axes_px), p.step_px)
-        radiance += self.halo_peak * np.exp(-(x * x + y * y) / (2 * self.halo_sigma_px ** 2))
+        out += self.peak * ramp((rho - 1.0) * min(self.semi_axes_px), p.step_px)
 
 
 @dataclass(frozen=True)
@@ -94,6 +104,7 @@ class Sparks:
     """Welding sparks: short bright streaks ``(x0, y0, x1, y1)`` of width ``width_px``."""
 
     kind: ClassVar[str] = "sparks"
+    layer: ClassVar[int] = 2  # in front of everything; higher layers are painted later
     segments_px: tuple[tuple[float, float, float, float], ...]
     width_px: float
     peak: float
@@ -125,6 +136,7 @@ class Reflection:
     """
 
     kind: ClassVar[str] = "reflection"
+    layer: ClassVar[int] = 0  # on the paint; higher layers are painted later
     edge: int
     offset_px: float
     start_px: float
@@ -159,6 +171,7 @@ class Occlusion:
     """
 
     kind: ClassVar[str] = "occlusion"
+    layer: ClassVar[int] = 1  # in front of the roof; higher layers are painted later
     vertices_px: tuple[tuple[float, float], ...]
     level: float
 

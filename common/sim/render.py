@@ -127,7 +127,7 @@ def _paint(radiance: np.ndarray, view: CameraView, x0: int, y0: int, step: int,
     dv = step * np.arange(h, dtype=np.float32) + np.float32(y0 - view.corner_px[1])
     du, dv = du[None, :], dv[:, None]
     patch = Patch(du=du, dv=dv, edge_dirs_px=view.edge_dirs_px, step_px=float(step))
-    for d in disturbances:
+    for d in sorted(disturbances, key=lambda d: d.layer):
         d.paint(radiance, patch)
 
 
