@@ -12,7 +12,8 @@ only training robust:
   pushed twice for the same error.
 * **Spark rejection.** Each feature is predicted from its last accepted value and the arm's
   measured motion since, ``f_pred = f_ref + J (RIst - RIst_ref)``; a feature further than
-  ``gate_px`` from its prediction is left out this cycle. The remaining rows are solved with
+  ``gate_px`` from its prediction is left out this cycle, with the other coordinate of its
+  corner. The remaining rows are solved with
   a Geman-McClure weighted least squares (eq. 15, 19) from the best leave-one-out start, so a
   single wrong coordinate the gate missed gets a weight near zero.
 * **Camera loss.** With features missing or rejected, the servo continues on the remaining
@@ -57,8 +58,11 @@ class ServoConfig:
     * ``max_step_mm`` / ``max_step_deg``: per-axis clamp of one cycle's correction.
     * ``cond_limit``: largest column-scaled condition number of the rows in use.
     * ``gate_px``: largest distance of a feature from its motion prediction, px.
+    * ``gate_motion_fraction``: the gate widens by this fraction of the predicted change.
     * ``gate_max_consecutive``: after this many rejections in a row the feature is trusted
-      again (its prediction is stale: the scene moved, or the model is off).
+      again whatever it says (a last resort: its prediction may have gone stale).
+    * ``gate_hold_cycles``: holding this many cycles in a row with the gate involved drops
+      its references (they may be stale) and trusts the features again.
     * ``gm_sigma_px2``: Geman-McClure scale of the per-cycle robust solve, px^2.
     * ``min_weight``: a row whose GM weight falls below this is counted as rejected.
     * ``integral_limit_mm`` / ``integral_limit_rad``: anti-windup bound of sum(e).
@@ -74,9 +78,11 @@ class ServoConfig:
     max_step_mm: float = 3.9
     max_step_deg: float = 0.29
     cond_limit: float = 50.0
-    gate_px: float = 3.0
-    gate_max_consecutive: int = 25
-    gm_sigma_px2: float = 1.0
+    gate_px: float = 1.5
+    gate_motion_fraction: float = 0.2
+    gate_max_consecutive: int = 250
+    gate_hold_cycles: int = 25
+    gm_sigma_px2: float = 9.0
     min_weight: float = 0.5
     integral_limit_mm: float = 5.0
     integral_limit_rad: float = 0.005
@@ -143,7 +149,9 @@ def _is_numeric_seq(v: Any) -> bool:
 _SCALAR_RULES: dict[str, tuple[str, bool, float]] = {
     "max_step_mm": ("float", True, 0.0), "max_step_deg": ("float", True, 0.0),
     "cond_limit": ("float", False, 1.0), "gate_px": ("float", True, 0.0),
-    "gate_max_consecutive": ("int", False, 1), "gm_sigma_px2": ("float", True, 0.0),
+    "gate_motion_fraction": ("float", False, 0.0),
+    "gate_max_consecutive": ("int", False, 1), "gate_hold_cycles": ("int", False, 1),
+    "gm_sigma_px2": ("float", True, 0.0),
     "min_weight": ("float", True, 0.0), "integral_limit_mm": ("float", False, 0.0),
     "integral_limit_rad": ("float", False, 0.0), "converged_mm": ("float", True, 0.0),
     "converged_rad": ("float", True, 0.0), "converged_cycles": ("int", False, 1),
@@ -217,6 +225,13 @@ def robust_solve(J: np.ndarray, e_px: np.ndarray, sigma_px2: float,
     return dx, w
 
 
+def whole_corners(mask_features: np.ndarray) -> np.ndarray:
+    """Widen a feature mask (8,) to whole corners: a camera's x and y stand or fall together
+    (a spark or glare moves the detected corner, not one of its coordinates)."""
+    pairs = np.asarray(mask_features, dtype=bool).reshape(-1, 2).any(axis=1)
+    return np.repeat(pairs, 2)
+
+
 def clamp_step_mm_deg(u_mm_rad: np.ndarray, max_step_mm_rad: np.ndarray) -> np.ndarray:
     """Per-axis clamp of a correction (mm, rad) returned in mm and deg; NaN becomes 0."""
     u = np.nan_to_num(np.asarray(u_mm_rad, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
@@ -274,23 +289,27 @@ class _Gate:
                    np.zeros(N_FEATURES, dtype=int))
 
     def reject(self, J: np.ndarray, f_px: np.ndarray, valid: np.ndarray,
-               rist_mm_deg: np.ndarray, gate_px: float, max_misses: int) -> np.ndarray:
-        """Mask of valid features off their prediction ``f_ref + J (rist - rist_ref)``.
+               rist_mm_deg: np.ndarray, gate_px: float, max_misses: int,
+               motion_fraction: float) -> np.ndarray:
+        """Mask of valid features (whole corners) off their prediction
+        ``f_ref + J (rist - rist_ref)`` by more than ``gate_px + motion_fraction |J d|``
+        (the model's error grows with the motion it predicts).
 
         When more than one corner is off and the innovations are explained by one rigid
         pose change ``J d`` (every row within ``gate_px``), the scene itself moved: nothing
         is rejected. A feature rejected ``max_misses`` cycles in a row is trusted again."""
         known = np.flatnonzero(valid & np.isfinite(self.f_ref_px))
-        innovation = np.zeros(N_FEATURES)
+        innovation, allowed = np.zeros(N_FEATURES), np.full(N_FEATURES, gate_px)
         for i in known:
-            moved = pose_difference_mm_rad(rist_mm_deg, self.rist_ref_mm_deg[i])
-            innovation[i] = f_px[i] - (self.f_ref_px[i] + J[i] @ moved)
-        off = (np.abs(innovation) > gate_px) & (self.misses < max_misses)
+            change = J[i] @ pose_difference_mm_rad(rist_mm_deg, self.rist_ref_mm_deg[i])
+            innovation[i] = f_px[i] - (self.f_ref_px[i] + change)
+            allowed[i] += motion_fraction * abs(change)
+        off = (np.abs(innovation) > allowed) & (self.misses < max_misses)
         if off.sum() > 2 and known.size > N_DOFS:
             d = np.linalg.lstsq(J[known], innovation[known], rcond=None)[0]
             if np.all(np.abs(innovation[known] - J[known] @ d) <= gate_px):
                 return np.zeros(N_FEATURES, dtype=bool)
-        return off
+        return whole_corners(off) & valid
 
     def update(self, f_px: np.ndarray, accepted: np.ndarray, missed: np.ndarray,
                rist_mm_deg: np.ndarray) -> None:
@@ -338,6 +357,7 @@ class ServoController:
         self._integral = np.zeros(N_DOFS)
         self._e_prev: np.ndarray | None = None
         self._gate = _Gate.empty()
+        self._gated_holds = 0
         self._converged_run = 0
         self._last_ipoc: int | None = None
 
@@ -357,14 +377,18 @@ class ServoController:
         residual = float(np.linalg.norm(f[valid] - self._f_d[valid])) if valid.any() else np.nan
         if not (np.isfinite(rist).all() and np.isfinite(rsol).all()):
             return self._hold(ipoc, residual, valid, 0, "robot state (RIst/RSol) not finite")
-        gated = self._gate.reject(self._J, f, valid, rist, self.config.gate_px,
-                                  self.config.gate_max_consecutive)
+        cfg = self.config
+        gated = self._gate.reject(self._J, f, valid, rist, cfg.gate_px,
+                                  cfg.gate_max_consecutive, cfg.gate_motion_fraction)
         dx, used, reason = self._estimate(f, valid & ~gated)
         rejected = valid & ~used if reason == "" else gated
-        self._gate.update(f, valid & ~rejected, rejected, rist)
+        back = rejected & self._consistent(f, dx)
+        self._gate.update(f, (valid & ~rejected) | back, rejected & ~back, rist)
         self.counters.rejected_features += int(rejected.sum())
         if reason:
+            self._forget_gate_if_stuck(bool(gated.any()))
             return self._hold(ipoc, residual, used, int(rejected.sum()), reason)
+        self._gated_holds = 0
         e_pred = dx + pose_difference_mm_rad(rsol, rist) if self.config.lag_compensation else dx
         u_mm_rad = self._pid(e_pred)
         rkorr = clamp_step_mm_deg(u_mm_rad, self.config.max_step_mm_rad)
@@ -372,6 +396,23 @@ class ServoController:
         self.counters.clamped += int(clamped)
         return ServoOutput(int(ipoc), rkorr, "servo", residual, dx, e_pred, used,
                            int(rejected.sum()), "", clamped, self._count_converged(e_pred))
+
+    def _forget_gate_if_stuck(self, gate_involved: bool) -> None:
+        """Holding because of the gate for ``gate_hold_cycles`` cycles in a row: its
+        references may be stale (nothing to re-admit features against while holding), so
+        they are dropped and the next cycle trusts every valid feature (the GM solve and
+        the conditioning check still apply)."""
+        self._gated_holds = self._gated_holds + 1 if gate_involved else 0
+        if self._gated_holds >= self.config.gate_hold_cycles:
+            self._gate, self._gated_holds = _Gate.empty(), 0
+
+    def _consistent(self, f: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """Features within ``gate_px`` of ``f_d + J dx`` (the pose the rows in use found):
+        a rejected feature that agrees again becomes the gate's reference again."""
+        if not np.isfinite(dx).all():
+            return np.zeros(N_FEATURES, dtype=bool)
+        with np.errstate(invalid="ignore"):
+            return np.abs(f - self._f_d - self._J @ dx) <= self.config.gate_px
 
     def _check_ipoc(self, ipoc: int) -> None:
         if self._last_ipoc is not None and ipoc <= self._last_ipoc:
@@ -390,8 +431,9 @@ class ServoController:
         rows = np.flatnonzero(usable)
         e_px = f - self._f_d
         dx, w = robust_solve(self._J[rows], e_px[rows], self.config.gm_sigma_px2)
-        used = usable.copy()
-        used[rows[w < self.config.min_weight]] = False
+        dropped = np.zeros(N_FEATURES, dtype=bool)
+        dropped[rows[w < self.config.min_weight]] = True
+        used = usable & ~whole_corners(dropped)
         if used.sum() == usable.sum():
             return dx, used, ""
         reason = self._conditioning_problem(used)

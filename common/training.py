@@ -187,6 +187,7 @@ class Trainer:
         self._nominal: np.ndarray | None = None
         self._samples: list[Sample] = []
         self._f_d: np.ndarray | None = None
+        self._fd_frames: list[np.ndarray] = []
         self._failed = ""
         self._total_frames = self.plan.fd_frames + self.plan.n_samples()
 
@@ -215,8 +216,14 @@ class Trainer:
 
     @property
     def f_d_px(self) -> np.ndarray | None:
-        """The nominal features (8,) px, per-feature median over ``fd_frames`` frames."""
+        """The nominal features (8,) px: per-feature median over the ``fd_frames`` frames
+        at the start and, once training is done, also over every sample at r = 0 (the
+        nominal pose too). Pooling frames spread over the whole training keeps a lamp that
+        stays on during the first frames from shifting f_d."""
         return None if self._f_d is None else self._f_d.copy()
+
+    def _nominal_sample_frames(self) -> list[np.ndarray]:
+        return [s.features for s in self._samples if abs(s.r) < 1e-12]
 
     @property
     def samples(self) -> list[Sample]:
@@ -285,6 +292,7 @@ class Trainer:
 
     def _take_frame(self, ipoc: int, f: np.ndarray, stop: _Stop) -> TrainAction:
         if stop.kind == "return":
+            self._f_d = nan_median(np.array(self._fd_frames + self._nominal_sample_frames()))
             self._advance()
             return self._action(np.zeros(6), [], "done")
         self._at.frames.append(f.copy())
@@ -295,7 +303,8 @@ class Trainer:
         wanted = self.plan.fd_frames if stop.kind == "f_d" else self.plan.frames_per_pose
         if len(self._at.frames) >= wanted:
             if stop.kind == "f_d":
-                self._f_d = nan_median(np.array(self._at.frames))
+                self._fd_frames = list(self._at.frames)
+                self._f_d = nan_median(np.array(self._fd_frames))
             self._advance()
         return self._action(np.zeros(6), new, "f_d" if stop.kind == "f_d" else "sample")
 

@@ -174,7 +174,7 @@ def test_a_spark_on_one_feature_for_one_cycle_does_not_jerk_the_robot(spark_cycl
     clean = _run(ServoController(_model(J)), J, 60, noise_px=0.05)
     hit = _run(ServoController(_model(J)), J, 60, noise_px=0.05, spoil=spark)
     out = hit.outputs[spark_cycle]
-    assert out.rejected_features == 1 and not out.used_features[3]
+    assert out.rejected_features == 2 and not out.used_features[2:4].any()  # its whole corner
     jerk = np.abs(out.rkorr_mm_deg - clean.outputs[spark_cycle].rkorr_mm_deg)
     assert np.all(jerk[:3] < 0.05) and np.all(jerk[3:] < 0.005), jerk
     np.testing.assert_allclose(hit.error_mm_rad[-1], clean.error_mm_rad[-1], atol=0.05)

@@ -108,12 +108,17 @@ def test_waits_for_the_arm_to_settle_by_robot_state_before_sampling():
 def test_f_d_is_a_robust_median_and_nan_features_are_kept_as_nan():
     def spoil(k, f):
         if k % 3 == 0:
-            f[0] += 50.0  # a lamp on some frames
+            f[0] += 50.0  # sparks on some frames
+        if k < 40:
+            f[2] += 30.0  # a lamp on during every f_d frame at the start
         f[7] = np.nan  # camera 4's y never valid
         return f
 
-    trainer, _, _ = _train(FAST, spoil=spoil)
-    np.testing.assert_allclose(trainer.f_d_px[:7], F_D[:7], atol=1e-6)
+    trainer, log, _ = _train(FAST, spoil=spoil)
+    fd_done = next(i for i, entry in enumerate(log) if entry[2].phase == "move")
+    assert fd_done < 40  # the lamp really covered the whole f_d phase
+    # pooled with the samples at r = 0 (nominal pose, arm settled to 0.05 mm)
+    np.testing.assert_allclose(trainer.f_d_px[:7], F_D[:7], atol=0.1)
     assert np.isnan(trainer.f_d_px[7])
     r, F = trainer.samples_by_dof()["y"]
     assert F.shape == (r.size, 8) and np.isnan(F[:, 7]).all()
