@@ -13,6 +13,21 @@ Quick use (the extractor and the camera worker code against these names)::
     frame.corner_px      # (2,) true straight-edge intersection, px (evaluation only)
     frame.disturbances   # e.g. ("lamp",)
 
+Facts for the corner extractor (defaults):
+
+* pixel coordinates: x right, y down, pixel centres at integers (OpenCV's convention);
+  ``frame.corner_px`` is the intersection of the two *straight* edges (distortion applied),
+  which lies just outside the rounded corner (rounding r = 15 mm, about 80 px);
+* at the nominal pose the corners sit about 95 px above the image centre, the edges are not
+  perpendicular in the image (perspective, camera roll) and about 5.3 px/mm; over the paper's
+  training range (20 mm, 5 deg) a corner moves up to about 220 px;
+* edge contrast 135 grey levels (35 vs 170, either polarity), Gaussian optical blur
+  sigma 0.9 px, noise sigma about 1.2..2.2 grey levels, cos^4 vignetting;
+* ``roi=(x0, y0, w, h)``: only that window is rendered in full detail (about 1 ms for
+  160x160, 1.7 ms for 240x240); outside it the frame is a coarse, noiseless fill for display.
+  Pass the window the tracker will search; use ``roi=None`` (about 14 ms) when lost.
+  Inside the window the pixels equal the full-detail frame for the same rng state.
+
 See :mod:`common.sim.cell` for frames and pose semantics, :mod:`common.sim.render` for the
 image model and :mod:`common.sim.disturb` for the disturbances.
 """
