@@ -140,6 +140,18 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
                         f"(is the port already in use?)") from None
 
 
+def poll_until(condition: Callable[[], bool], timeout_s: float, poll_s: float = 0.005) -> bool:
+    """Check ``condition()`` every ``poll_s`` until true (True) or ``timeout_s`` passed (False).
+
+    For Zenoh states that have no notification in the Python API (matching status)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
+    return True
+
+
 class RateLimitedLog:
     """Log at most one line per ``key`` every ``interval_s``, saying how many were suppressed."""
 
@@ -174,14 +186,9 @@ class TypedPublisher:
         """The ``seq`` the next message will get (= number of messages sent)."""
         return self._seq
 
-    def wait_for_subscribers(self, timeout_s: float, poll_s: float = 0.005) -> bool:
+    def wait_for_subscribers(self, timeout_s: float) -> bool:
         """Wait until some subscriber (this process's or remote) matches the key."""
-        deadline = time.monotonic() + timeout_s
-        while not self._pub.matching_status:
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(poll_s)
-        return True
+        return poll_until(lambda: self._pub.matching_status.matching, timeout_s)
 
     def put(self, msg: Message) -> Message:
         """Send ``msg`` stamped with the next ``seq`` and ``t_ns = time.time_ns()``."""
@@ -344,9 +351,12 @@ class Bus:
         seq = iter(range(2**63))
 
         def on_query(query: zenoh.Query) -> None:
-            reply = self._answer(str(query.key_expr), query.payload, handler)
-            query.reply(query.key_expr, reply.stamped(next(seq), time.time_ns()).encode(),
-                        encoding=MSGPACK)
+            # `with` finalises the query at once: else the querier waits for its timeout
+            # whenever something (a logged traceback) keeps this frame and the query alive
+            with query:
+                reply = self._answer(str(query.key_expr), query.payload, handler)
+                query.reply(query.key_expr, reply.stamped(next(seq), time.time_ns()).encode(),
+                            encoding=MSGPACK)
 
         self._entities.append(self.session.declare_queryable(self.key(suffix), on_query))
 
@@ -365,22 +375,37 @@ class Bus:
             return Reply(ok=False, message=f"{cmd.command} failed: {type(exc).__name__}: {exc}")
 
     def query(self, suffix: str, cmd: Command, timeout_s: float = 2.0) -> Reply | None:
-        """Send ``cmd`` to the queryable on ``suffix``; the first valid reply, or None.
+        """Send ``cmd`` to the queryable on ``suffix``; its first valid reply, or None.
 
-        Blocks up to ``timeout_s``. Never call it from a Zenoh callback.
+        Waits (up to ``timeout_s`` in all) for a matching queryable to be known, so a query
+        right after start-up does not fail only because discovery is still under way.
+        Blocks; never call it from a Zenoh callback.
         """
-        payload = cmd.stamped(0, time.time_ns()).encode()
-        replies = self.session.get(self.key(suffix), payload=payload, encoding=MSGPACK,
-                                   timeout=timeout_s)
+        deadline = time.monotonic() + timeout_s
+        querier = self.session.declare_querier(  # no consolidation: the first reply at once
+            self.key(suffix), timeout=timeout_s,
+            consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE))
+        try:
+            if not poll_until(lambda: querier.matching_status.matching, timeout_s):
+                return None
+            payload = cmd.stamped(0, time.time_ns()).encode()
+            replies = querier.get(payload=payload, encoding=MSGPACK)
+            return self._first_reply(suffix, replies, deadline)
+        finally:
+            querier.undeclare()
+
+    def _first_reply(self, suffix: str, replies: Any, deadline: float) -> Reply | None:
         for answer in replies:
             sample = answer.ok
             if sample is None:
                 log.warning("query %s: error reply %r", suffix, answer.err.payload.to_bytes())
-                continue
-            try:
-                return Reply.decode(sample.payload.to_bytes())
-            except MessageError as exc:
-                self._reject(str(sample.key_expr), exc)
+            else:
+                try:
+                    return Reply.decode(sample.payload.to_bytes())
+                except MessageError as exc:
+                    self._reject(str(sample.key_expr), exc)
+            if time.monotonic() >= deadline:
+                break
         return None
 
     # -- liveliness --------------------------------------------------------------------------
@@ -403,3 +428,10 @@ class Bus:
         wanted = set(services)
         with self._alive_cv:
             return self._alive_cv.wait_for(lambda: wanted <= self._alive, timeout=timeout_s)
+
+    def wait_for_gone(self, services: Iterable[str], timeout_s: float) -> bool:
+        """Wait until none of the named services' tokens is seen; False on timeout."""
+        unwanted = set(services)
+        with self._alive_cv:
+            return self._alive_cv.wait_for(lambda: not unwanted & self._alive,
+                                           timeout=timeout_s)
