@@ -495,6 +495,50 @@ class SimTruth(Message):
 
 
 @message_type
+class SimScene(Message):
+    """The simulated cell's scene (sim-world -> camera workers): the car body and the
+    disturbances. Published when it changes and once a second; a new car is a new ``scene``."""
+
+    KEY: ClassVar[str] = "sim/scene"
+
+    scene: int = spec(Int(), "scene number, +1 per new car body")
+    car_pose: tuple[float, ...] = spec(Vec(6), "car body pose in BASE " + _POSE)
+    initial_error: tuple[float, ...] = spec(
+        Vec(6), "pose error of the nominal tool pose for this car: mm for x,y,z, rad for a,b,c")
+    disturb: bool = spec(Bool(), "disturbances (lamp, sparks, ...) on")
+    seed: int = spec(Int(), "seed of the scene's disturbances and noise")
+
+
+@message_type
+class TrainProgress(Message):
+    """Training progress (fusion-servo -> all), on every phase change and every few cycles."""
+
+    KEY: ClassVar[str] = "train/progress"
+
+    phase: str = spec(Str(), "f_d, move, settle, sample, return, done or failed")
+    progress: float = spec(Float(lo=0.0, hi=1.0), "share of the planned frames taken, 0..1")
+    samples: int = spec(Int(), "training samples taken so far")
+    detail: str = spec(Str(), "where the sweep is, e.g. 'x pose 3/21 (r = -8 mm)'")
+
+
+@message_type
+class TrainResult(Message):
+    """The end of a training run (fusion-servo -> all, recorded): the model or what failed."""
+
+    KEY: ClassVar[str] = "train/result"
+    MAX_BYTES: ClassVar[int] = 1024 * 1024
+
+    ok: bool = spec(Bool(), "true when a new model was accepted and is in use")
+    task: str = spec(Str(), "the task the model is for")
+    message: str = spec(Str(max_len=65536),
+                        "what happened (why the model was rejected, if it was)")
+    samples: int = spec(Int(), "training samples used")
+    model_path: str = spec(Str(), "where the model file was saved (empty if none)")
+    model_json: str = spec(Str(max_len=900_000),
+                           "the model file's JSON text (ibvs-jacobian/1), empty if none")
+
+
+@message_type
 class Command(Message):
     """A query payload asking a service to do something (``ibvs train``, ``status``, ...).
 
@@ -525,7 +569,8 @@ class Reply(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.key_expr(): cls
-    for cls in (RobotState, RobotCorrection, CameraCorner, ServoStatus, TrainSample, SimTruth)
+    for cls in (RobotState, RobotCorrection, CameraCorner, ServoStatus, TrainSample, SimTruth,
+                SimScene, TrainProgress, TrainResult)
 }
 """Published (pub/sub) message types by key pattern (``*`` = one key segment)."""
 

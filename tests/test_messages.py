@@ -21,7 +21,10 @@ from common.messages import (
     RobotCorrection,
     RobotState,
     ServoStatus,
+    SimScene,
     SimTruth,
+    TrainProgress,
+    TrainResult,
     TrainSample,
     message_type_for_key,
 )
@@ -99,6 +102,11 @@ _EXAMPLES: dict[type[Message], Message] = {
     ServoStatus: ServoStatus(ipoc=7, mode="servo", residual=1.5, counters={"late": 2}),
     TrainSample: TrainSample(dof="a", index=3, r=0.01, features=[NAN] * 8, ipoc=7),
     SimTruth: SimTruth(ipoc=7, pose_error=[0.1, 0.2, 0.3, 0.0, 0.0, 0.001]),
+    SimScene: SimScene(scene=2, car_pose=[1500, 0, 800, 90, 0, 0], initial_error=[1, 2, 3, 0, 0,
+                       0.01], disturb=True, seed=42),
+    TrainProgress: TrainProgress(phase="move", progress=0.25, samples=10, detail="x 3/21"),
+    TrainResult: TrainResult(ok=False, task="t", message="rank 5", samples=0, model_path="",
+                             model_json=""),
     Command: Command(command="status"),
     Reply: Reply(ok=True, message="fine"),
 }
@@ -117,6 +125,12 @@ def _wire(cls: type[Message], **changes) -> bytes:
 
 
 ALL = list(_EXAMPLES)
+
+
+@pytest.mark.parametrize("cls", ALL, ids=lambda c: c.__name__)
+def test_example_round_trip(cls):
+    msg = _EXAMPLES[cls].stamped(3, 1_700_000_000_000_000_000)
+    assert _same(cls.decode(msg.encode()), msg)
 
 
 @pytest.mark.parametrize("cls", ALL, ids=lambda c: c.__name__)
@@ -234,8 +248,9 @@ def test_keys_and_registry():
     assert message_type_for_key("robot/correction") is RobotCorrection
     assert message_type_for_key("camera/4/preview") is None
     assert message_type_for_key("robot/state/extra") is None
-    assert set(MESSAGE_TYPES) == {"robot/state", "robot/correction", "camera/*/corner",
+    assert set(MESSAGE_TYPES) >= {"robot/state", "robot/correction", "camera/*/corner",
                                   "servo/status", "train/sample", "sim/truth"}
+    assert set(MESSAGE_TYPES.values()) <= set(_EXAMPLES), "every type needs a tested example"
     with pytest.raises(ValueError, match="camera"):
         CameraCorner.key_for()
 
