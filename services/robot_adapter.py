@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import signal
 import threading
 import time
@@ -68,20 +69,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--spin-ms", type=float, default=1.0, metavar="MS",
                        help="realtime: busy-wait this long before each cycle start, for a "
                             "low jitter (default 1)")
+    group.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                       help="realtime: run the cycle thread under SCHED_FIFO priority P "
+                            "(1-99; needs CAP_SYS_NICE; default 0 = normal scheduling)")
 
 
 def krc_config_from_args(args: argparse.Namespace) -> KrcConfig:
-    """The controller's config: the ``[robot]`` table of ``--config``, then the flags."""
-    table: dict = {}
+    """The controller's config: the cell config's ``robot`` section (as
+    :func:`common.config.cell_config_from_mapping` resolves it), then the flags."""
+    cfg = KrcConfig()
     if args.config:
+        from common.config import cell_config_from_mapping  # only a --config run needs it
+
         try:
-            table = dict(tomllib.loads(Path(args.config).read_text()).get("robot", {}))
+            data = tomllib.loads(Path(args.config).read_text())
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise UserError(f"cannot read the cell config {args.config!r}: {exc}") from None
+        cfg = cell_config_from_mapping(data).robot
     overrides = {"max_late": args.max_late, "seed": args.seed,
                  "start_pose_mm_deg": args.start_pose}
-    table.update({k: v for k, v in overrides.items() if v is not None})
-    return KrcConfig.from_mapping(table)
+    return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
 
 
 class CorrectionInbox:
@@ -162,6 +169,7 @@ class Adapter:
         self.bus, self.core, self.mode, self.clock = bus, core, mode, clock
         self.inbox = CorrectionInbox()
         self.start_lag_us = Ring()  # actual minus scheduled cycle start (realtime)
+        self.publish_lag_us = Ring()  # scheduled cycle start to its state sent (realtime)
         self.latency_us = Ring()  # correction t_ns -> receipt here (one-way, same host)
         self.skipped_cycles = 0
         self._lock = threading.Lock()
@@ -209,26 +217,33 @@ class Adapter:
                 "superseded": self.inbox.superseded, "overflow": self.inbox.overflow,
                 "skipped_cycles": self.skipped_cycles,
                 "start_lag_us": self.start_lag_us.summary(),
+                "publish_lag_us": self.publish_lag_us.summary(),
                 "latency_us": self.latency_us.summary(),
                 "config": dataclasses.asdict(self.core.config)}
 
     # -- the cycle -----------------------------------------------------------------------------
 
-    def publish(self, state: RobotStateData) -> None:
+    def prepare(self, start_s: float) -> tuple[RobotStateData, RobotState]:
+        """Open the cycle starting at ``start_s`` and build its state message (not sent)."""
+        with self._lock:
+            state = self.core.start_cycle(start_s)
         c = state.counters
         rejected = (c.rejected_ipoc + c.rejected_late + c.rejected_value + self.inbox.overflow
                     + self.bus.rejects.get(self._correction_key, 0))
-        self._pub.put(RobotState(
+        return state, RobotState(
             ipoc=state.ipoc, rist=state.rist_mm_deg, rsol=state.rsol_mm_deg,
             delay=state.delay, status=state.status, stop_reason=state.stop_reason,
             mode=self.mode, active=state.active, late=c.consecutive_late, clamped=c.clamped,
-            rejected=rejected))
+            rejected=rejected)
+
+    def send(self, msg: RobotState) -> None:
+        """Publish a prepared state (the publisher stamps ``seq`` and ``t_ns`` now)."""
+        self._pub.put(msg)
 
     def begin(self, start_s: float) -> RobotStateData:
-        """Open a cycle and publish its state."""
-        with self._lock:
-            state = self.core.start_cycle(start_s)
-        self.publish(state)
+        """Open a cycle and publish its state at once."""
+        state, msg = self.prepare(start_s)
+        self.send(msg)
         return state
 
     def finish(self, now_s: float, received_at_s: float | None = None) -> None:
@@ -265,6 +280,9 @@ def sleep_until(clock: Callable[[], float], target_s: float, spin_s: float) -> N
 def run_realtime(adapter: Adapter, stop: threading.Event, spin_s: float) -> None:
     """Cycle n starts at ``t0 + n * cycle_s``; its replies are judged at the deadline.
 
+    The state is built ``spin_s`` before the start (a command arriving in that window shows
+    in the next cycle's state); at the start only the stamping and sending remain.
+
     A cycle that would start more than half a deadline late is skipped (counted in
     ``skipped_cycles``): the servo would not have the time to answer it.
     """
@@ -273,9 +291,12 @@ def run_realtime(adapter: Adapter, stop: threading.Event, spin_s: float) -> None
     n = 0
     while not stop.is_set():
         start_s = t0_s + n * cfg.cycle_s
+        sleep_until(adapter.clock, start_s - spin_s, 0.0)
+        _, msg = adapter.prepare(start_s)  # the work before the start: only the send at it
         sleep_until(adapter.clock, start_s, spin_s)
         adapter.start_lag_us.add((adapter.clock() - start_s) * 1e6)
-        adapter.begin(start_s)
+        adapter.send(msg)
+        adapter.publish_lag_us.add((adapter.clock() - start_s) * 1e6)
         deadline_s = start_s + cfg.deadline_s
         sleep_until(adapter.clock, deadline_s, 0.0)
         adapter.finish(max(adapter.clock(), deadline_s))
@@ -293,6 +314,20 @@ def run_lockstep(adapter: Adapter, stop: threading.Event, timeout_s: float) -> N
         arrived = adapter.inbox.wait_for(state.ipoc, timeout_s, stop)
         adapter.finish(start_s + cycle_s,
                        received_at_s=start_s if arrived else start_s + cycle_s)
+
+
+def set_realtime_priority(priority: int) -> None:
+    """SCHED_FIFO for the calling thread only (Zenoh's threads keep normal scheduling).
+
+    The loop sleeps most of each cycle, so it takes little CPU; the kernel's RT throttling
+    still bounds it. Without the permission the adapter runs on with a warning.
+    """
+    if priority == 0:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as exc:
+        log.warning("cannot use SCHED_FIFO priority %d (%s): normal scheduling", priority, exc)
 
 
 def _install_stop_handlers() -> tuple[threading.Event, list[str]]:
@@ -318,12 +353,15 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--lockstep-timeout {args.lockstep_timeout}: must be positive")
     if not 0 <= args.spin_ms < cfg.cycle_s * 1e3:
         raise ConfigError(f"--spin-ms {args.spin_ms}: must be 0 or more and less than the cycle")
+    if not 0 <= args.rt_priority <= 99:
+        raise ConfigError(f"--rt-priority {args.rt_priority}: must be 0 (off) or 1..99")
     stop, signal_names = _install_stop_handlers()
     with Bus(args.cell, SERVICE, bus_config_from_args(args)) as bus:
         adapter = Adapter(bus, KrcController(cfg), args.mode)
         log.info("robot-adapter on cell %s, %s mode, cycle %.0f ms, max late %d",
                  args.cell, args.mode, cfg.cycle_s * 1e3, cfg.max_late)
         if args.mode == "realtime":
+            set_realtime_priority(args.rt_priority)
             run_realtime(adapter, stop, args.spin_ms / 1e3)
         else:
             run_lockstep(adapter, stop, args.lockstep_timeout)
