@@ -120,6 +120,11 @@ class CornerGrouper:
         self._slots[ipoc] = _Slot()
         return self._slots[ipoc]
 
+    def is_complete(self, ipoc: int) -> bool:
+        """True when all four cameras' corners (valid or not) for ``ipoc`` have arrived."""
+        slot = self._slots.get(ipoc)
+        return slot is not None and slot.arrived() == N_CAMERAS
+
     def pop_complete(self) -> list[GroupedFeatures]:
         """Take every pending IPOC for which all four corners arrived, oldest first.
 

@@ -25,6 +25,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "corners": ("services.corners", "run the corner extractor on image files"),
     "robot-adapter": ("services.robot_adapter", "the KRC-1 external-control emulation (12 ms)"),
     "record": ("services.recorder", "record every message of the cell to MCAP"),
+    "camera-worker": ("services.camera_worker", "one camera: frames -> corner -> Zenoh"),
+    "fusion-servo": ("services.fusion_servo", "groups corners, trains J, servos the robot"),
+    "sim-world": ("services.sim_world", "the simulated car body, disturbances and truth"),
+    "train": ("services.control_client", "ask the running fusion-servo to train J"),
+    "servo": ("services.control_client", "ask the running fusion-servo to servo"),
+    "hold": ("services.control_client", "ask the running fusion-servo to hold the robot"),
+    "status": ("services.control_client", "show the running cell's status"),
     "launch": ("services.launch", "start and supervise the services of one host"),
     "zenoh-router": ("services.zrouter", "a Zenoh router for discovery between hosts"),
 }
@@ -61,6 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     parser = argparse.ArgumentParser(prog=f"ibvs {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
+    parser.set_defaults(command_name=name)
     args = parser.parse_args(rest)
     try:
         return int(module.run(args) or 0)

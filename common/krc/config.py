@@ -15,8 +15,9 @@ from typing import Any
 
 from common.errors import ConfigError
 
-DEFAULT_START_POSE_MM_DEG: tuple[float, ...] = (1500.0, 0.0, 1200.0, 0.0, 0.0, 180.0)
-"""A KR-125 tool over a car roof: 1.5 m in front of the base, 1.2 m up, tool pointing down."""
+DEFAULT_START_POSE_MM_DEG: tuple[float, ...] = (1500.0, 0.0, 1300.0, 0.0, 0.0, 180.0)
+"""A KR-125 tool over a car roof: 1.5 m in front of the base, 1.3 m up (200 mm above the roof
+opening of the simulated cell, common.sim.SimCellConfig), tool pointing down."""
 
 
 @dataclass(frozen=True)

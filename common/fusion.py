@@ -1,0 +1,205 @@
+"""The fusion-servo's modes: idle, train, servo, hold, stopped (pure; no I/O, no clock).
+
+One :meth:`FusionCore.cycle` per robot cycle turns the grouped features of that cycle and
+the robot's state into the correction to send, plus what to publish (training samples,
+progress, status). Commands (``train``, ``servo``, ``hold``, ``idle``) change the mode.
+
+* **idle / hold**: zero correction (the robot stays where it is). ``hold`` is asked for;
+  ``idle`` is where the servo starts and where training ends.
+* **train** (paper section 3, Algorithm 1): a :class:`common.training.Trainer` drives the
+  robot through the training poses by corrections; when it is done, :meth:`finish_training`
+  fits the model (:func:`common.jacobian.build_model`, support test included). A model that
+  fails is reported and not used; the previous model stays.
+* **servo**: :class:`common.control.ServoController` on the current model.
+* **stopped**: the robot reports "stopped"; nothing is sent but zeros until it runs again,
+  and then the servo is idle (a human decides to servo again).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.control import ServoConfig, ServoController
+from common.jacobian import JacobianModel, ModelRejected, build_model
+from common.training import Sample, Trainer, TrainingPlan
+
+MODES = ("idle", "train", "servo", "hold", "stopped")
+
+
+@dataclass(frozen=True)
+class TrainingOutcome:
+    """The end of a training run: the new model, or why there is none."""
+
+    ok: bool
+    message: str
+    model: JacobianModel | None
+    samples: int
+
+
+@dataclass(frozen=True)
+class CycleOutput:
+    """What the service publishes for one cycle."""
+
+    ipoc: int
+    rkorr_mm_deg: np.ndarray
+    mode: str
+    residual_px: float
+    detail: str = ""
+    samples: tuple[Sample, ...] = ()
+    progress: float | None = None
+    training_finished: bool = False
+
+
+@dataclass
+class FusionCounters:
+    """Totals for ``servo/status``."""
+
+    cycles: int = 0
+    holds: int = 0
+    rejected_features: int = 0
+    clamped: int = 0
+    missing_corners: int = 0
+    trainings: int = 0
+    trainings_failed: int = 0
+
+
+@dataclass
+class FusionCore:
+    """Mode machine of the fusion-servo; see the module docstring."""
+
+    task: str
+    plan: TrainingPlan
+    servo_config: ServoConfig
+    estimator: str = "gm"
+    sigma_px2: float | None = None
+    model: JacobianModel | None = None
+    mode: str = "idle"
+    counters: FusionCounters = field(default_factory=FusionCounters)
+    last_outcome: TrainingOutcome | None = None
+    _trainer: Trainer | None = None
+    _controller: ServoController | None = None
+    _robot_stopped: bool = False
+
+    @property
+    def training_samples(self) -> int:
+        """Samples taken by the training run in progress (0 when none runs)."""
+        return len(self._trainer.samples) if self._trainer is not None else 0
+
+    def command(self, name: str) -> tuple[bool, str]:
+        """Switch mode: ``train``, ``servo``, ``hold`` or ``idle``; ``(ok, message)``."""
+        if name not in ("train", "servo", "hold", "idle"):
+            return False, f"unknown command {name!r}; use train, servo, hold, idle or status"
+        if self._robot_stopped and name in ("train", "servo"):
+            return False, "the robot is stopped: re-enable it first (ibvs robot-enable)"
+        if name == "servo":
+            if self.model is None:
+                return False, "no Jacobian model yet: run `ibvs train` first"
+            self._controller = ServoController(self.model, self.servo_config)
+        if name == "train":
+            self._trainer = Trainer(self.plan)
+        self.mode = name
+        return True, self._describe_mode()
+
+    def _describe_mode(self) -> str:
+        if self.mode == "servo" and self.model is not None:
+            return (f"servoing with model {self.model.task!r} "
+                    f"(condition number {self.model.condition_number:.1f})")
+        if self.mode == "train":
+            return f"training: {self.plan.n_samples()} samples planned"
+        return self.mode
+
+    def cycle(self, ipoc: int, features_px: np.ndarray, missing: int, rist_mm_deg: np.ndarray,
+              rsol_mm_deg: np.ndarray, robot_running: bool) -> CycleOutput:
+        """One robot cycle; ``missing``: how many cameras gave no valid corner."""
+        self.counters.cycles += 1
+        self.counters.missing_corners += int(missing)
+        if not robot_running:
+            return self._robot_is_stopped(ipoc)
+        if self._robot_stopped:  # running again after a stop: wait for a command
+            self._robot_stopped = False
+            self.mode = "idle"
+        if self.mode == "train":
+            return self._train(ipoc, features_px, rist_mm_deg, rsol_mm_deg)
+        if self.mode == "servo":
+            return self._servo(ipoc, features_px, rist_mm_deg, rsol_mm_deg)
+        return CycleOutput(ipoc, np.zeros(6), self.mode, _residual(features_px, self.model))
+
+    def _robot_is_stopped(self, ipoc: int) -> CycleOutput:
+        if not self._robot_stopped:
+            self._robot_stopped, self._trainer, self._controller = True, None, None
+        self.mode = "stopped"
+        return CycleOutput(ipoc, np.zeros(6), "stopped", np.nan, "robot stopped")
+
+    def _train(self, ipoc: int, f: np.ndarray, rist: np.ndarray, rsol: np.ndarray
+               ) -> CycleOutput:
+        assert self._trainer is not None
+        action = self._trainer.step(ipoc, f, rist, rsol)
+        return CycleOutput(ipoc, action.rkorr_mm_deg, "train", _residual(f, self.model),
+                           f"{action.phase}: {action.message}", tuple(action.samples),
+                           action.progress, training_finished=action.done)
+
+    def _servo(self, ipoc: int, f: np.ndarray, rist: np.ndarray, rsol: np.ndarray
+               ) -> CycleOutput:
+        assert self._controller is not None
+        out = self._controller.step(ipoc, f, rist, rsol)
+        self.counters.rejected_features += out.rejected_features
+        self.counters.clamped += int(out.clamped)
+        if out.mode == "hold":
+            self.counters.holds += 1
+            return CycleOutput(ipoc, out.rkorr_mm_deg, "hold", out.residual_px, out.reason)
+        detail = "converged" if out.converged else ""
+        return CycleOutput(ipoc, out.rkorr_mm_deg, "servo", out.residual_px, detail)
+
+    def finish_training(self, created: str | None = None,
+                        recording: str | None = None) -> TrainingOutcome:
+        """Fit the model from the finished training run; the servo goes idle.
+
+        The new model replaces the current one only when it passes the support test and is
+        well conditioned; otherwise the outcome says what failed and the old model stays.
+        """
+        trainer, self._trainer, self.mode = self._trainer, None, "idle"
+        if trainer is None:
+            return TrainingOutcome(False, "no training was running", None, 0)
+        self.counters.trainings += 1
+        n = len(trainer.samples)
+        if trainer.failed:
+            outcome = TrainingOutcome(False, f"training failed: {trainer.failed}", None, n)
+        else:
+            outcome = self._fit(trainer, created, recording)
+        if not outcome.ok:
+            self.counters.trainings_failed += 1
+        self.last_outcome = outcome
+        return outcome
+
+    def _fit(self, trainer: Trainer, created: str | None, recording: str | None
+             ) -> TrainingOutcome:
+        n = len(trainer.samples)
+        try:
+            model = build_model(trainer.samples_by_dof(), task=self.task, sigma=self.sigma_px2,
+                                method=self.estimator, f_d=trainer.f_d_px,
+                                training=_training_summary(self.plan), recording=recording,
+                                created=created)
+        except ModelRejected as exc:
+            return TrainingOutcome(False, str(exc), exc.model, n)
+        self.model = model
+        outliers = int(np.sum(model.n_rejected))
+        return TrainingOutcome(True, f"model {self.task!r} trained from {n} samples: "
+                               f"condition number {model.condition_number:.1f}, "
+                               f"{outliers} outlier samples down-weighted", model, n)
+
+
+def _residual(f: np.ndarray, model: JacobianModel | None) -> float:
+    """``|f - f_d|`` (px) over the valid features, NaN without a model or features."""
+    if model is None:
+        return float("nan")
+    ok = np.isfinite(f)
+    return float(np.linalg.norm(f[ok] - model.f_d[ok])) if ok.any() else float("nan")
+
+
+def _training_summary(plan: TrainingPlan) -> dict:
+    """The ``training`` block of the model file: ranges, steps and frames per pose."""
+    return {"dofs": list(plan.dofs), "span_mm_deg": list(plan.span_mm_deg),
+            "step_mm_deg": list(plan.step_mm_deg), "frames_per_pose": plan.frames_per_pose,
+            "fd_frames": plan.fd_frames}

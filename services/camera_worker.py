@@ -1,0 +1,197 @@
+"""``ibvs camera-worker --camera N``: one camera's frames -> corner -> ``camera/N/corner``.
+
+For every robot cycle (``--trigger cycle``, the default) or at a fixed frame rate
+(``--trigger rate --fps F``) the worker takes a frame from its frame source (the simulated cell
+by default; ``--source dir:PATH``, ``video:FILE`` or ``device:N`` for real images), tracks the
+corner with the OpenCV extractor (:class:`common.vision.tracker.CornerTracker`) and publishes
+it with the IPOC of the robot state the frame was taken at. When it falls behind it skips to
+the newest robot state (counted, never queued up): a stale corner is worth nothing to a 12 ms
+loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.bus import Bus
+from common.config import CellConfig
+from common.messages import CameraCorner, RobotState, SimScene
+from common.sim import SimCell
+from common.vision.corners import ExtractorParams
+from common.vision.tracker import CornerTracker, TrackerParams
+from services._common import (
+    add_bus_arguments,
+    bus_config_from_args,
+    install_signal_handlers,
+    setup_logging,
+)
+from services.cellconfig import add_config_argument, load_cell_config
+from services.frame_sources import FrameSource, SimSource, open_source
+
+log = logging.getLogger("camera-worker")
+
+
+class LatestSlot:
+    """The newest value put, handed out once (older ones are overwritten and counted)."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._value: object | None = None
+        self.overwritten = 0
+
+    def put(self, value: object) -> None:
+        """Store ``value`` (from a Zenoh callback: never blocks for long)."""
+        with self._cv:
+            if self._value is not None:
+                self.overwritten += 1
+            self._value = value
+            self._cv.notify()
+
+    def take(self, timeout_s: float) -> object | None:
+        """The newest value, or None after ``timeout_s``."""
+        with self._cv:
+            if self._value is None:
+                self._cv.wait(timeout_s)
+            value, self._value = self._value, None
+            return value
+
+
+@dataclass
+class CornerPipeline:
+    """Frame source + tracker with a constant-velocity prediction (pure apart from the source).
+
+    The prediction ``2 p[n-1] - p[n-2]`` keeps the search window on the corner while the
+    servo moves the robot by up to a few mm per cycle (tens of px per frame).
+    """
+
+    source: FrameSource
+    tracker: CornerTracker
+    previous_px: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the track (a new car body: the corner may be anywhere)."""
+        self.tracker.reset()
+        self.previous_px = None
+
+    def _prediction(self) -> np.ndarray | None:
+        last = self.tracker.last_valid_px
+        if last is None or self.previous_px is None or self.tracker.misses:
+            return None if last is None else np.asarray(last, float)
+        return 2.0 * np.asarray(last, float) - self.previous_px
+
+    def _roi(self, predicted: np.ndarray | None) -> tuple[int, int, int, int] | None:
+        if predicted is None:
+            return None
+        w, h = self.tracker.params.window_px
+        return (round(predicted[0] - w / 2), round(predicted[1] - h / 2), w, h)
+
+    def process(self, ipoc: int, rist_mm_deg: np.ndarray) -> tuple[float, float, bool, float,
+                                                                     str]:
+        """Grab the frame of cycle ``ipoc`` and track: ``(x, y, valid, quality, reason)``."""
+        predicted = self._prediction()
+        grabbed = self.source.grab(ipoc, rist_mm_deg, self._roi(predicted))
+        if grabbed.image is None:
+            return float("nan"), float("nan"), False, 0.0, grabbed.reason or "no-frame"
+        last = self.tracker.last_valid_px
+        result = self.tracker.update(grabbed.image, predicted)
+        if result.valid:
+            self.previous_px = None if last is None else np.asarray(last, float)
+            return float(result.x), float(result.y), True, float(result.quality), ""
+        return float("nan"), float("nan"), False, float(result.quality), result.reason or "?"
+
+
+def make_pipeline(cfg: CellConfig, camera: int, source_spec: str) -> CornerPipeline:
+    """The worker's pipeline from the cell config and ``--source``."""
+    if source_spec == "sim":
+        source: FrameSource = SimSource(SimCell(cfg.sim), camera, cfg.disturbances,
+                                        cfg.camera.capture_latency_cycles)
+    else:
+        source = open_source(source_spec)
+    params = TrackerParams(window_px=(cfg.camera.window_px, cfg.camera.window_px),
+                           extractor=ExtractorParams(polarity=cfg.camera.polarity))
+    return CornerPipeline(source, CornerTracker(params))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``ibvs camera-worker``."""
+    parser.add_argument("--camera", type=int, required=True, choices=(1, 2, 3, 4),
+                        help="which camera (corner) this worker is: 1..4")
+    parser.add_argument("--source", default="sim",
+                        help="frame source: sim (default: the simulated cell), dir:PATH, "
+                             "video:FILE or device:N")
+    parser.add_argument("--trigger", choices=("cycle", "rate"), default=None,
+                        help="a frame every robot cycle, or at --fps (default: cell config)")
+    parser.add_argument("--fps", type=float, default=None, help="frame rate for --trigger rate")
+    add_config_argument(parser)
+    add_bus_arguments(parser)
+
+
+class CameraWorker:
+    """The service's wiring: robot states (and sim scenes) in, corners out."""
+
+    def __init__(self, bus: Bus, pipeline: CornerPipeline, camera: int) -> None:
+        self.bus, self.pipeline, self.camera = bus, pipeline, camera
+        self.states = LatestSlot()
+        self.scenes = LatestSlot()
+        self.scene_id = -1
+        self.frames = 0
+        self.publisher = bus.publisher(CameraCorner, realtime=True, camera=camera)
+        bus.subscribe(RobotState.KEY, RobotState, lambda m, _k: self.states.put(m))
+        if isinstance(pipeline.source, SimSource):
+            bus.subscribe(SimScene.KEY, SimScene, lambda m, _k: self.scenes.put(m))
+
+    def _apply_scene(self) -> None:
+        scene = self.scenes.take(0.0)
+        if isinstance(scene, SimScene) and scene.scene != self.scene_id:
+            assert isinstance(self.pipeline.source, SimSource)
+            self.pipeline.source.set_scene(np.array(scene.car_pose), scene.disturb, scene.seed)
+            self.pipeline.reset()
+            self.scene_id = scene.scene
+            log.info("camera %d: scene %d (disturbances %s)", self.camera, scene.scene,
+                     "on" if scene.disturb else "off")
+
+    def step(self, state: RobotState) -> None:
+        """One frame for ``state``: extract and publish."""
+        self._apply_scene()
+        x, y, valid, quality, reason = self.pipeline.process(state.ipoc, np.array(state.rist))
+        self.publisher.put(CameraCorner(camera=self.camera, ipoc=state.ipoc, x=x, y=y,
+                                        valid=valid, quality=quality, reason=reason))
+        self.frames += 1
+
+    def run(self, stop: threading.Event, trigger: str, fps: float) -> None:
+        """Until ``stop``: per robot state (trigger cycle) or at ``fps`` (trigger rate)."""
+        latest: RobotState | None = None
+        period_s = 1.0 / fps
+        while not stop.is_set():
+            state = self.states.take(0.1 if trigger == "cycle" else period_s)
+            if isinstance(state, RobotState):
+                latest = state
+                if trigger == "cycle":
+                    self.step(state)
+                    continue
+            if trigger == "rate" and latest is not None:
+                self.step(latest)
+                stop.wait(period_s)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run one camera worker until SIGINT/SIGTERM."""
+    setup_logging(args.log_level)
+    cfg = load_cell_config(args.config)
+    pipeline = make_pipeline(cfg, args.camera, args.source)
+    trigger = args.trigger or cfg.camera.trigger
+    fps = args.fps or cfg.camera.fps
+    stop = install_signal_handlers()
+    with Bus(args.cell, f"camera-{args.camera}", bus_config_from_args(args)) as bus:
+        worker = CameraWorker(bus, pipeline, args.camera)
+        log.info("camera %d: %s source, trigger %s", args.camera, args.source, trigger)
+        worker.run(stop, trigger, fps)
+        log.info("camera %d: %d frames, %d robot states skipped", args.camera, worker.frames,
+                 worker.states.overwritten)
+    pipeline.source.close()
+    return 0

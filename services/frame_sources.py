@@ -1,0 +1,169 @@
+"""Frame sources of a camera worker, behind one interface.
+
+A frame source answers "the image this camera took for robot cycle IPOC" (``grab``). The
+default source is the simulated cell (it renders the view from the robot's actual pose, with
+disturbances); a directory of image files, a video file and a camera device are the others.
+The camera worker cannot tell them apart.
+
+``roi`` is a hint: the window the corner tracker will search. The simulated source renders only
+that window in full detail when it is given (the rest of the frame is filled cheaply), which is
+what keeps four cameras at 83 frames/s on two cores; real sources ignore it.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from common.errors import UserError
+from common.sim import DisturbanceConfig, Disturber, SimCell
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
+
+
+@dataclass(frozen=True)
+class Grabbed:
+    """One frame: the grey image (or None when the source had none) and what it contained."""
+
+    image: np.ndarray | None
+    reason: str = ""
+    disturbances: tuple[str, ...] = ()
+
+
+class FrameSource(Protocol):
+    """What a camera worker needs from a camera."""
+
+    def grab(self, ipoc: int, rist_mm_deg: np.ndarray,
+             roi: tuple[int, int, int, int] | None) -> Grabbed:
+        """The frame for robot cycle ``ipoc`` (actual pose ``rist_mm_deg``)."""
+        ...
+
+    def close(self) -> None:
+        """Release the device or file."""
+        ...
+
+
+def _to_grey(image: np.ndarray) -> np.ndarray:
+    if image.ndim == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    return image
+
+
+class DirectorySource:
+    """Image files of a directory in name order, one per cycle, looping at the end."""
+
+    def __init__(self, path: str | Path, loop: bool = True) -> None:
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise UserError(f"frame directory {self.path} does not exist")
+        self.files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not self.files:
+            raise UserError(f"frame directory {self.path} holds no images "
+                            f"({', '.join(IMAGE_SUFFIXES)})")
+        self.loop = loop
+        self.index = 0
+
+    def grab(self, ipoc: int, rist_mm_deg: np.ndarray,
+             roi: tuple[int, int, int, int] | None) -> Grabbed:
+        if self.index >= len(self.files):
+            if not self.loop:
+                return Grabbed(None, "end-of-files")
+            self.index = 0
+        path = self.files[self.index]
+        self.index += 1
+        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        return Grabbed(image, "" if image is not None else f"unreadable: {path.name}")
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+class CaptureSource:
+    """A video file or a camera device through ``cv2.VideoCapture``."""
+
+    def __init__(self, target: str | int) -> None:
+        self.capture = cv2.VideoCapture(target)
+        if not self.capture.isOpened():
+            raise UserError(f"cannot open video source {target!r}: not a readable video file "
+                            f"or camera device")
+
+    def grab(self, ipoc: int, rist_mm_deg: np.ndarray,
+             roi: tuple[int, int, int, int] | None) -> Grabbed:
+        ok, image = self.capture.read()
+        if not ok:
+            return Grabbed(None, "no-frame")
+        return Grabbed(_to_grey(image))
+
+    def close(self) -> None:
+        self.capture.release()
+
+
+class PoseDelayLine:
+    """The robot pose ``latency_cycles`` cycles ago: a camera's capture latency.
+
+    ``push(rist)`` once per cycle; ``delayed()`` is the pose the frame was exposed at (the
+    oldest held, until enough cycles have passed).
+    """
+
+    def __init__(self, latency_cycles: int) -> None:
+        if latency_cycles < 0:
+            raise UserError("capture latency must be >= 0 cycles")
+        self.poses: deque[np.ndarray] = deque(maxlen=latency_cycles + 1)
+
+    def push(self, rist_mm_deg: np.ndarray) -> np.ndarray:
+        """Add this cycle's pose; return the pose of the frame taken now."""
+        self.poses.append(np.asarray(rist_mm_deg, dtype=float))
+        return self.poses[0]
+
+
+def open_source(spec: str) -> FrameSource:
+    """A real frame source from ``dir:PATH``, ``video:FILE`` or ``device:N``."""
+    kind, _, target = spec.partition(":")
+    if kind == "dir" and target:
+        return DirectorySource(target)
+    if kind == "video" and target:
+        if not Path(target).is_file():
+            raise UserError(f"video file {target} does not exist")
+        return CaptureSource(target)
+    if kind == "device" and target.isdigit():
+        return CaptureSource(int(target))
+    raise UserError(f"frame source {spec!r} is not understood; use sim, dir:PATH, "
+                    f"video:FILE or device:N")
+
+
+class SimSource:
+    """The simulated cell as a camera: renders camera ``camera`` at the robot's actual pose.
+
+    The car body pose and the disturbance process come from the current scene
+    (:meth:`set_scene`); the pose the frame is exposed at is ``capture_latency_cycles`` old.
+    """
+
+    def __init__(self, cell: SimCell, camera: int, disturbances: DisturbanceConfig,
+                 capture_latency_cycles: int = 0) -> None:
+        self.cell = cell
+        self.camera = camera
+        self.disturbance_config = disturbances
+        self.delay = PoseDelayLine(capture_latency_cycles)
+        self.set_scene(car_pose_mm_deg=None, disturb=False, seed=0)
+
+    def set_scene(self, car_pose_mm_deg: np.ndarray | None, disturb: bool, seed: int) -> None:
+        """A new car body (or the nominal one) and whether disturbances are on."""
+        self.car_pose = None if car_pose_mm_deg is None else np.asarray(car_pose_mm_deg, float)
+        self.disturb = disturb
+        self.disturber = Disturber(self.disturbance_config, seed=seed * 16 + self.camera)
+        self.rng = np.random.default_rng([seed, self.camera])
+
+    def grab(self, ipoc: int, rist_mm_deg: np.ndarray,
+             roi: tuple[int, int, int, int] | None) -> Grabbed:
+        pose = self.delay.push(rist_mm_deg)
+        active = self.disturber.next_frame(self.camera) if self.disturb else ()
+        frame = self.cell.render(self.camera, pose, self.car_pose, self.rng, active, roi)
+        return Grabbed(frame.image, "", frame.disturbances)
+
+    def close(self) -> None:
+        """Nothing to release."""

@@ -1,0 +1,251 @@
+"""``ibvs fusion-servo``: groups the corners of each cycle, trains J, servos the robot.
+
+Every ``robot/state`` opens a cycle. The four ``camera/N/corner`` of that IPOC are grouped
+(:class:`common.grouping.CornerGrouper`); the cycle is answered with one ``robot/correction``
+as soon as all four are in, or at the answer deadline with the corners that came (realtime:
+``--answer-budget-ms`` after the state arrived; lockstep: ``--lockstep-wait-s``, simulated
+time, so a loaded machine never changes the result). The mode machine
+(:class:`common.fusion.FusionCore`) decides the correction. ``servo/status`` goes out every
+cycle; training publishes ``train/sample`` per frame, ``train/progress`` and ``train/result``
+(with the model JSON) and saves the model to ``<model_dir>/<task>.json``.
+
+Commands on ``servo/command``: ``train``, ``servo``, ``hold``, ``idle``, ``status``.
+The service never reads ground truth (``sim/*``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from common.bus import Bus
+from common.config import CellConfig
+from common.errors import UserError
+from common.fusion import CycleOutput, FusionCore
+from common.grouping import CornerGrouper
+from common.jacobian import load_model, model_json, save_model
+from common.messages import (
+    CameraCorner,
+    Command,
+    Reply,
+    RobotCorrection,
+    RobotState,
+    ServoStatus,
+    TrainProgress,
+    TrainResult,
+    TrainSample,
+)
+from services._common import (
+    add_bus_arguments,
+    bus_config_from_args,
+    install_signal_handlers,
+    setup_logging,
+)
+from services.cellconfig import add_config_argument, load_cell_config
+
+log = logging.getLogger("fusion-servo")
+PROGRESS_EVERY_CYCLES = 25
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``ibvs fusion-servo``."""
+    parser.add_argument("--model", metavar="FILE", default=None,
+                        help="Jacobian model file to load and save (default "
+                             "<task.model_dir>/<task.name>.json of the cell config)")
+    parser.add_argument("--estimator", choices=("gm", "gm-paper", "ls"), default=None,
+                        help="how training fits J (default: the cell config's estimator)")
+    parser.add_argument("--answer-budget-ms", type=float, default=7.0,
+                        help="realtime: answer a cycle this long after its state at the "
+                             "latest, with the corners that came (default 7 ms of the 12)")
+    parser.add_argument("--lockstep-wait-s", type=float, default=2.0,
+                        help="lockstep: wait this long for a cycle's four corners")
+    parser.add_argument("--recording", default=None,
+                        help="recording name to write into trained models (informative)")
+    add_config_argument(parser)
+    add_bus_arguments(parser)
+
+
+def model_path_for(cfg: CellConfig, override: str | None) -> Path:
+    """Where the task's model file lives."""
+    return Path(override) if override else Path(cfg.task.model_dir) / f"{cfg.task.name}.json"
+
+
+def make_core(cfg: CellConfig, model_path: Path, estimator: str | None) -> FusionCore:
+    """The mode machine, with the task's model when its file exists (a bad one is an error)."""
+    model = load_model(model_path) if model_path.exists() else None
+    return FusionCore(task=cfg.task.name, plan=cfg.training, servo_config=cfg.servo,
+                      estimator=estimator or cfg.estimator.method,
+                      sigma_px2=cfg.estimator.sigma_or_none, model=model)
+
+
+@dataclass
+class _Cycle:
+    state: RobotState
+    deadline: float
+
+
+class FusionServo:
+    """The service's wiring around :class:`FusionCore` (one thread runs :meth:`run`)."""
+
+    def __init__(self, bus: Bus, core: FusionCore, model_path: Path, *, budget_s: float,
+                 lockstep_wait_s: float, recording: str | None) -> None:
+        self.bus, self.core, self.model_path = bus, core, model_path
+        self.budget_s, self.lockstep_wait_s, self.recording = budget_s, lockstep_wait_s, recording
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
+        self.grouper = CornerGrouper(max_pending=32)
+        self.commands: queue.SimpleQueue = queue.SimpleQueue()
+        self.correction = bus.publisher(RobotCorrection, realtime=True)
+        self.status = bus.publisher(ServoStatus)
+        self.sample_pub = bus.publisher(TrainSample)
+        self.progress_pub = bus.publisher(TrainProgress)
+        self.result_pub = bus.publisher(TrainResult)
+        self.cycle: _Cycle | None = None
+        self.last_phase = ""
+        self.late_answers = 0
+        bus.subscribe(RobotState.KEY, RobotState, lambda m, _k: self.events.put(m))
+        bus.subscribe("camera/*/corner", CameraCorner, lambda m, _k: self.events.put(m))
+        bus.queryable("servo/command", self.on_command)
+
+    # -- commands (Zenoh thread: only hand over and wait briefly for the loop's answer) ------
+    def on_command(self, cmd: Command) -> Reply:
+        """Answer ``servo/command``; mode changes are applied by the loop thread."""
+        if cmd.command == "status":
+            return Reply(ok=True, message=self.core.mode, data=self.status_data())
+        answer: queue.SimpleQueue = queue.SimpleQueue()
+        self.commands.put((cmd.command, answer))
+        try:
+            ok, message = answer.get(timeout=1.0)
+        except queue.Empty:
+            return Reply(ok=False, message="the servo loop did not answer within 1 s")
+        return Reply(ok=ok, message=message, data=self.status_data())
+
+    def status_data(self) -> dict:
+        """Mode, model and counters, for ``status`` replies."""
+        model = self.core.model
+        outcome = self.core.last_outcome
+        return {"mode": self.core.mode, "model": str(self.model_path) if model else "",
+                "condition_number": float(model.condition_number) if model else -1.0,
+                "last_training": outcome.message if outcome else "",
+                "counters": self.counters()}
+
+    def counters(self) -> dict[str, int]:
+        """Every counter the status reports."""
+        c = self.core.counters
+        return {"cycles": c.cycles, "holds": c.holds, "rejected_features": c.rejected_features,
+                "clamped": c.clamped, "missing_corners": c.missing_corners,
+                "late_answers": self.late_answers, "bus_rejects": sum(self.bus.rejects.values()),
+                "stale_corners": self.grouper.counters.stale,
+                "trainings": c.trainings, "trainings_failed": c.trainings_failed}
+
+    def _apply_commands(self) -> None:
+        while True:
+            try:
+                name, answer = self.commands.get_nowait()
+            except queue.Empty:
+                return
+            answer.put(self.core.command(name))
+
+    # -- the loop ----------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        """Until ``stop``: collect states and corners, answer every cycle once."""
+        while not stop.is_set():
+            self._apply_commands()
+            timeout = 0.05 if self.cycle is None else max(0.0, self.cycle.deadline
+                                                          - time.monotonic())
+            try:
+                event = self.events.get(timeout=min(timeout, 0.05))
+            except queue.Empty:
+                event = None
+            if isinstance(event, RobotState):
+                self._new_state(event)
+            elif isinstance(event, CameraCorner):
+                self.grouper.add(event.camera, event.ipoc, event.x, event.y, event.valid,
+                                 event.reason)
+            self._maybe_answer()
+
+    def _new_state(self, state: RobotState) -> None:
+        if self.cycle is not None:  # a new state before we answered the last: answer now
+            self.late_answers += 1
+            self._answer()
+        wait = self.lockstep_wait_s if state.mode == "lockstep" else self.budget_s
+        self.cycle = _Cycle(state, time.monotonic() + wait)
+
+    def _maybe_answer(self) -> None:
+        cycle = self.cycle
+        if cycle is None:
+            return
+        if self.grouper.is_complete(cycle.state.ipoc) or time.monotonic() >= cycle.deadline:
+            self._answer()
+
+    def _answer(self) -> None:
+        cycle, self.cycle = self.cycle, None
+        assert cycle is not None
+        s = cycle.state
+        group = self.grouper.take(s.ipoc)
+        out = self.core.cycle(s.ipoc, group.features_px, len(group.missing), np.array(s.rist),
+                              np.array(s.rsol), s.status == "running")
+        self.correction.put(RobotCorrection(ipoc=s.ipoc, rkorr=tuple(map(float,
+                                                                         out.rkorr_mm_deg))))
+        self._publish(out)
+        if out.training_finished:
+            self._finish_training()
+
+    def _publish(self, out: CycleOutput) -> None:
+        residual = out.residual_px if np.isfinite(out.residual_px) else float("nan")
+        self.status.put(ServoStatus(ipoc=out.ipoc, mode=out.mode, residual=residual,
+                                    counters=self.counters(), detail=out.detail[:200]))
+        for s in out.samples:
+            self.sample_pub.put(TrainSample(dof=s.dof, index=s.index, r=float(s.r),
+                                            features=tuple(map(float, s.features)),
+                                            ipoc=s.ipoc))
+        if out.progress is not None:
+            phase = out.detail.split(":", 1)[0]
+            if phase != self.last_phase or out.ipoc % PROGRESS_EVERY_CYCLES == 0:
+                self.last_phase = phase
+                n = self.core.training_samples
+                self.progress_pub.put(TrainProgress(phase=phase, progress=float(out.progress),
+                                                    samples=n, detail=out.detail[:200]))
+
+    def _finish_training(self) -> None:
+        created = datetime.now(UTC).isoformat(timespec="seconds")
+        outcome = self.core.finish_training(created=created, recording=self.recording)
+        path, text = "", ""
+        if outcome.ok and outcome.model is not None:
+            self.model_path.parent.mkdir(parents=True, exist_ok=True)
+            save_model(outcome.model, self.model_path)
+            path, text = str(self.model_path), model_json(outcome.model)
+        log.log(logging.INFO if outcome.ok else logging.WARNING, "training: %s",
+                outcome.message)
+        self.progress_pub.put(TrainProgress(phase="done" if outcome.ok else "failed",
+                                            progress=1.0, samples=outcome.samples,
+                                            detail=outcome.message[:200]))
+        self.result_pub.put(TrainResult(ok=outcome.ok, task=self.core.task,
+                                        message=outcome.message, samples=outcome.samples,
+                                        model_path=path, model_json=text))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the fusion-servo until SIGINT/SIGTERM."""
+    setup_logging(args.log_level)
+    cfg = load_cell_config(args.config)
+    model_path = model_path_for(cfg, args.model)
+    try:
+        core = make_core(cfg, model_path, args.estimator)
+    except UserError as exc:
+        raise UserError(f"model {model_path}: {exc}") from None
+    stop = install_signal_handlers()
+    with Bus(args.cell, "fusion-servo", bus_config_from_args(args)) as bus:
+        service = FusionServo(bus, core, model_path, budget_s=args.answer_budget_ms / 1000.0,
+                              lockstep_wait_s=args.lockstep_wait_s, recording=args.recording)
+        log.info("fusion-servo: task %s, model %s", cfg.task.name,
+                 model_path if core.model else "none yet (train first)")
+        service.run(stop)
+    return 0

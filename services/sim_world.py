@@ -1,0 +1,158 @@
+"""``ibvs sim-world``: the simulated cell's world: the car body, disturbances, ground truth.
+
+Holds the scene (where the car body is, whether the lamp and sparks are on) and publishes it
+on ``sim/scene`` (on change and once a second) for the camera workers, which render from it.
+For every ``robot/state`` it publishes ``sim/truth``: the true pose error of the robot's
+actual pose relative to the car (PROTOCOL.md), for the recorder and for evaluation only; no
+service that controls the robot subscribes to it.
+
+Commands on ``sim/command`` (``ibvs sim new-car ...`` or any Zenoh get):
+``new-car`` with ``initial_error`` [6] (mm, rad) or ``random`` true (a car within
+``max_offset_mm``/``max_offset_deg``), ``nominal-car`` (the training car),
+``disturb`` with ``on`` true/false, and ``status``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from common.bus import Bus
+from common.messages import Command, Reply, RobotState, SimScene, SimTruth
+from common.sim import SimCell
+from services._common import (
+    add_bus_arguments,
+    bus_config_from_args,
+    install_signal_handlers,
+    setup_logging,
+)
+from services.cellconfig import add_config_argument, load_cell_config
+
+log = logging.getLogger("sim-world")
+SCENE_REPEAT_S = 1.0
+
+
+@dataclass(frozen=True)
+class Scene:
+    """The car body and the disturbance switch of one scene."""
+
+    scene: int
+    car_pose_mm_deg: tuple[float, ...]
+    initial_error_mm_rad: tuple[float, ...]
+    disturb: bool
+    seed: int
+
+    def message(self) -> SimScene:
+        """As the ``sim/scene`` message."""
+        return SimScene(scene=self.scene, car_pose=self.car_pose_mm_deg,
+                        initial_error=self.initial_error_mm_rad, disturb=self.disturb,
+                        seed=self.seed)
+
+
+class World:
+    """The scene and its commands (pure apart from the cell's math)."""
+
+    def __init__(self, cell: SimCell, seed: int, disturb: bool) -> None:
+        self.cell = cell
+        nominal = tuple(float(v) for v in cell.nominal_car_pose_mm_deg)
+        self.scene = Scene(0, nominal, (0.0,) * 6, disturb, seed)
+        self._lock = threading.Lock()
+
+    def new_car(self, initial_error_mm_rad: np.ndarray | None) -> Scene:
+        """A new car body: with the given initial error of the nominal tool pose, else nominal.
+        """
+        with self._lock:
+            if initial_error_mm_rad is None:
+                car = self.cell.nominal_car_pose_mm_deg
+            else:
+                car = self.cell.car_pose_for_initial_error(initial_error_mm_rad)
+            err = self.cell.initial_error_for_car_pose(car)
+            self.scene = replace(self.scene, scene=self.scene.scene + 1,
+                                 car_pose_mm_deg=tuple(map(float, car)),
+                                 initial_error_mm_rad=tuple(map(float, err)),
+                                 seed=self.scene.seed + 1)
+            return self.scene
+
+    def set_disturb(self, on: bool) -> Scene:
+        """Turn the disturbances on or off (a new scene number, same car)."""
+        with self._lock:
+            self.scene = replace(self.scene, scene=self.scene.scene + 1, disturb=bool(on))
+            return self.scene
+
+    def truth(self, state: RobotState) -> SimTruth:
+        """The true pose error of the robot's actual pose for the current car."""
+        err = self.cell.pose_error_mm_rad(state.rist, self.scene.car_pose_mm_deg)
+        return SimTruth(ipoc=state.ipoc, pose_error=tuple(map(float, err)))
+
+    def handle(self, cmd: Command) -> Reply:
+        """Answer a ``sim/command``."""
+        if cmd.command == "new-car":
+            err = cmd.args.get("initial_error")
+            if err is not None:
+                arr = np.asarray(err, dtype=float)
+                if arr.shape != (6,) or not np.isfinite(arr).all():
+                    return Reply(ok=False, message="initial_error needs 6 finite numbers "
+                                                   "[x, y, z] mm, [a, b, c] rad")
+                scene = self.new_car(arr)
+            else:
+                scene = self.new_car(None)
+            return Reply(ok=True, message=f"scene {scene.scene}: new car", data=_data(scene))
+        if cmd.command == "nominal-car":
+            scene = self.new_car(None)
+            return Reply(ok=True, message=f"scene {scene.scene}: nominal car", data=_data(scene))
+        if cmd.command == "disturb":
+            scene = self.set_disturb(bool(cmd.args.get("on", True)))
+            return Reply(ok=True, message=f"disturbances {'on' if scene.disturb else 'off'}",
+                         data=_data(scene))
+        if cmd.command == "status":
+            return Reply(ok=True, message=f"scene {self.scene.scene}", data=_data(self.scene))
+        return Reply(ok=False, message=f"unknown command {cmd.command!r}; use new-car, "
+                                       "nominal-car, disturb or status")
+
+
+def _data(scene: Scene) -> dict:
+    return {"scene": scene.scene, "car_pose": list(scene.car_pose_mm_deg),
+            "initial_error": list(scene.initial_error_mm_rad), "disturb": scene.disturb}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``ibvs sim-world``."""
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed of the disturbances and sensor noise (default: config)")
+    parser.add_argument("--no-disturb", action="store_true",
+                        help="start with the lamp, sparks, reflections and occlusions off")
+    add_config_argument(parser)
+    add_bus_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve the simulated world until SIGINT/SIGTERM."""
+    setup_logging(args.log_level)
+    cfg = load_cell_config(args.config)
+    seed = cfg.scenario.seed if args.seed is None else args.seed
+    world = World(SimCell(cfg.sim), seed, cfg.scenario.disturb and not args.no_disturb)
+    stop = install_signal_handlers()
+    states: queue.SimpleQueue[RobotState] = queue.SimpleQueue()
+    with Bus(args.cell, "sim-world", bus_config_from_args(args)) as bus:
+        scene_pub = bus.publisher(SimScene)
+        truth_pub = bus.publisher(SimTruth)
+        bus.subscribe(RobotState.KEY, RobotState, lambda m, _k: states.put(m))
+        bus.queryable("sim/command", world.handle)
+        published, last_sent = -1, 0.0
+        while not stop.is_set():
+            if world.scene.scene != published or time.monotonic() - last_sent > SCENE_REPEAT_S:
+                scene = world.scene
+                scene_pub.put(scene.message())
+                published, last_sent = scene.scene, time.monotonic()
+            try:
+                state = states.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            truth_pub.put(world.truth(state))
+    return 0
