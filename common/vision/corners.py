@@ -8,10 +8,11 @@ Method (pure numpy + cv2, no I/O):
    Hough transform (:mod:`common.vision.edges`). Sparks and glare add lines; they are kept.
 2. Every pair of lines is tested as a corner: not parallel, intersecting inside the window, each
    line's support lying on *one* side of the intersection (a ray from the corner, possibly with
-   a gap where the tip is rounded), and the two gradients agreeing that the wedge between the
-   rays is darker (or brighter) than its surroundings. Pairs are scored by
-   ``min(support_1, support_2) * sin(angle)``; a runner-up within ``ambiguity_ratio`` of the best
-   at another place makes the result invalid ("ambiguous").
+   a gap where the tip is rounded), the two gradients agreeing that the wedge between the
+   rays is darker (or brighter) than its surroundings, and both edges separating the same two
+   grey levels (a spark's or a glare's edge has a much brighter side than the roof). Pairs
+   are scored by ``min(support_1, support_2) * sin(angle)``; a runner-up within
+   ``ambiguity_ratio`` of the best at another place makes the result invalid ("ambiguous").
 3. Each ray of the best pair is re-localised to sub-pixel accuracy along its normal
    (:mod:`common.vision.subpixel`), leaving out the rounded tip (found from the residuals of a
    fit to the outer half of the ray) and the part where the profile would see the other edge;
@@ -35,6 +36,7 @@ import numpy as np
 
 from common.vision.edges import EdgePoints, Line, detect_lines, edge_points
 from common.vision.subpixel import (
+    GUARD_SAMPLES,
     EdgeSamples,
     intersect_lines,
     robust_line_fit,
@@ -70,6 +72,7 @@ class ExtractorParams:
     min_one_side_fraction: float = 0.85
     max_tip_gap_px: float = 130.0
     ambiguity_ratio: float = 0.6
+    level_tolerance: float = 0.3
     profile_half_width_px: float = 6.0
     max_ray_px: float = 240.0
     tip_margin_px: float = 4.0
@@ -201,7 +204,28 @@ def _wedge_polarity(r1: _Ray, r2: _Ray) -> str:
     return ""
 
 
-def _pair(l1: Line, l2: Line, shape_hw: tuple[int, int], p: ExtractorParams) -> _Candidate | str:
+def _side_levels(image: np.ndarray, line: Line, offset_px: float = 3.0) -> np.ndarray:
+    """Median grey levels ``[dark side, bright side]`` at ``offset_px`` on each side of the
+    line's supporting points (nearest pixel)."""
+    h, w = image.shape
+    levels = []
+    for sign in (-1.0, 1.0):
+        q = np.rint(line.inliers + sign * offset_px * line.normal).astype(np.int64)
+        q[:, 0] = np.clip(q[:, 0], 0, w - 1)
+        q[:, 1] = np.clip(q[:, 1], 0, h - 1)
+        levels.append(float(np.median(image[q[:, 1], q[:, 0]])))
+    return np.array(levels)
+
+
+def _same_regions(lv1: np.ndarray, lv2: np.ndarray, p: ExtractorParams) -> bool:
+    """Whether two edges separate the same two regions: both dark sides and both bright sides
+    within ``level_tolerance`` of the step (or of ``min_contrast``, if larger)."""
+    tol = p.level_tolerance * max(min(lv1[1] - lv1[0], lv2[1] - lv2[0]), p.min_contrast)
+    return bool(np.all(np.abs(lv1 - lv2) <= tol))
+
+
+def _pair(l1: Line, l2: Line, shape_hw: tuple[int, int], p: ExtractorParams,
+          levels: tuple[np.ndarray, np.ndarray]) -> _Candidate | str:
     """The corner formed by two lines, or the reason they do not form one."""
     cos_angle = abs(float(np.dot(l1.direction, l2.direction)))
     if cos_angle > math.cos(math.radians(p.min_corner_angle_deg)):
@@ -216,6 +240,8 @@ def _pair(l1: Line, l2: Line, shape_hw: tuple[int, int], p: ExtractorParams) -> 
     if r1 is None or r2 is None:
         return "no-corner"
     polarity = _wedge_polarity(r1, r2)
+    if not _same_regions(*levels, p):
+        return "no-corner"
     if not polarity or (p.polarity != "any" and polarity != p.polarity):
         return "no-corner"
     score = min(r1.support, r2.support) * math.sqrt(1.0 - cos_angle**2)
@@ -239,9 +265,10 @@ def find_candidate(image: np.ndarray, p: ExtractorParams) -> _Candidate | str:
     if len(lines) < 2:
         return "one-edge" if lines else "no-edges"
     cands, reasons = [], []
+    levels = [_side_levels(image, line) for line in lines]
     for i in range(len(lines)):
         for j in range(i + 1, len(lines)):
-            out = _pair(lines[i], lines[j], image.shape[:2], p)
+            out = _pair(lines[i], lines[j], image.shape[:2], p, (levels[i], levels[j]))
             (cands if isinstance(out, _Candidate) else reasons).append(out)
     if not cands:
         return _reason_without_pair(reasons)
@@ -272,8 +299,9 @@ def _tip_start_px(s: EdgeSamples, t0_px: float, p: ExtractorParams) -> float:
 
 def _start_px(ray_dir: np.ndarray, other_dir: np.ndarray, p: ExtractorParams) -> float:
     """Distance from the corner beyond which a profile of half-width h across this ray stays
-    clear of the other edge: ``t0 = (h + 1 + h |cos a|) / sin a``, ``a`` the corner angle."""
-    hw = p.profile_half_width_px
+    clear of the other edge: ``t0 = (h + 1 + h |cos a|) / sin a``, ``a`` the corner angle and
+    ``h`` the profile's reach (half-width plus guard samples)."""
+    hw = p.profile_half_width_px + GUARD_SAMPLES
     cos_a = abs(float(np.dot(ray_dir, other_dir)))
     return (hw + 1.0 + hw * cos_a) / math.sqrt(max(1.0 - cos_a**2, 1e-12))
 
@@ -325,7 +353,8 @@ def _refine(img: np.ndarray, cand: _Candidate, p: ExtractorParams) -> _Refined |
 
 def _quality(r: _Refined) -> float:
     """Geometric mean of the contrast, residual, support and angle scores (see CornerResult)."""
-    sin_a = abs(float(np.cross(r.directions[0], r.directions[1])))
+    d1, d2 = r.directions
+    sin_a = abs(float(d1[0] * d2[1] - d1[1] * d2[0]))
     scores = (min(r.contrast / 60.0, 1.0),
               1.0 / (1.0 + (max(r.rms_px) / 0.25) ** 2),
               min(min(r.n_points) / 60.0, 1.0),

@@ -23,6 +23,7 @@ import numpy as np
 from common.vision.edges import fit_line_tls
 
 _PLATEAU = 3  # samples averaged at each end of a profile for p_lo and p_hi
+GUARD_SAMPLES = 3  # extra samples beyond each end, only checked for other structure
 
 
 @dataclass(frozen=True)
@@ -56,15 +57,21 @@ def _running_mean(v: np.ndarray, n: int) -> np.ndarray:
 
 def sample_edge(image_f32: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray,
                 normal: np.ndarray, t_px: np.ndarray, *, half_width_px: float,
-                step_px: float, min_contrast: float, plateau_run: int = 9) -> EdgeSamples:
+                step_px: float, min_contrast: float, plateau_run: int = 9,
+                max_overshoot: float = 0.12) -> EdgeSamples:
     """Sub-pixel edge points on the ray ``corner + t ray_dir`` (see the module docstring).
 
     ``image_f32`` (H, W) float32; ``p_lo``, ``p_hi`` are running means over ``plateau_run``
     neighbouring profiles (the grey levels vary slowly along an edge). Samples whose profile
     leaves the image, whose step is below ``min_contrast`` grey levels or has the wrong sign, or
-    whose normalised profile is far from a monotonic step (an extra edge in it) are dropped.
+    whose normalised profile leaves ``[-max_overshoot, 1 + max_overshoot]`` (another edge, a
+    reflection or a spark in it) are dropped; that test also covers ``GUARD_SAMPLES`` beyond
+    each end (a highlight just outside the profile would bias its plateau unseen).
     """
-    s = np.arange(-half_width_px, half_width_px + 1e-9, step_px)
+    if len(t_px) == 0:
+        return EdgeSamples(np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+    reach = half_width_px + GUARD_SAMPLES * step_px
+    s = np.arange(-reach, reach + 1e-9, step_px)
     base = corner[None, :] + t_px[:, None] * ray_dir[None, :]
     map_x = (base[:, 0:1] + s[None, :] * normal[0]).astype(np.float32)
     map_y = (base[:, 1:2] + s[None, :] * normal[1]).astype(np.float32)
@@ -74,13 +81,15 @@ def sample_edge(image_f32: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray,
     prof = cv2.remap(image_f32, map_x, map_y, cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
     # Plateaus averaged over neighbouring profiles too: their noise would otherwise dominate.
-    lo = _running_mean(prof[:, :_PLATEAU].mean(axis=1), plateau_run)
-    hi = _running_mean(prof[:, -_PLATEAU:].mean(axis=1), plateau_run)
+    g = GUARD_SAMPLES
+    lo = _running_mean(prof[:, g:g + _PLATEAU].mean(axis=1), plateau_run)
+    hi = _running_mean(prof[:, -g - _PLATEAU:-g].mean(axis=1), plateau_run)
     contrast = hi - lo
     ok = inside & (contrast >= min_contrast)
     u = (prof - lo[:, None]) / np.where(ok, contrast, 1.0)[:, None]
-    ok &= (u.min(axis=1) > -0.35) & (u.max(axis=1) < 1.35)
-    integral = step_px * (u.sum(axis=1) - 0.5 * (u[:, 0] + u[:, -1]))
+    ok &= (u.min(axis=1) > -max_overshoot) & (u.max(axis=1) < 1.0 + max_overshoot)
+    core = u[:, g:-g]
+    integral = step_px * (core.sum(axis=1) - 0.5 * (core[:, 0] + core[:, -1]))
     s_edge = half_width_px - integral
     xy = base + s_edge[:, None] * normal[None, :]
     return EdgeSamples(xy[ok], t_px[ok], contrast[ok])

@@ -1,0 +1,194 @@
+"""Benchmark of the corner extractor (issue 3 targets) on frames of the simulated cell.
+
+Run from the repository root: ``python tests/benchmarks/bench_corners.py``. Writes the
+``corners`` section of docs/BENCHMARKS.md. Single thread (``cv2.setNumThreads(1)``).
+
+* accuracy on undisturbed frames (rounded corners, both polarities, the four cameras, random
+  tool poses within the paper's training ranges, +-10 mm and +-2.5 deg): error of the window
+  search (320x320 around the corner, offset as a tracker's would be) and of the whole-frame
+  search from the true intersection of the straight edges; also on a distortion-free cell,
+  which separates the extractor from the lens's bending of the straight edges;
+* frames without a corner (blank, noise only, a single edge, a parallel band): valid results;
+* time per frame at 1024x768: window search, whole-frame search, tracker update;
+* disturbances (lamp, sparks, reflection, occlusion, one kind per frame): share of frames with a
+  gross error (> 1 px) while claiming valid, share flagged invalid.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from common.sim import KINDS, SimCell, SimCellConfig, sample_disturbance
+from common.sim.camera import Intrinsics
+from common.vision import CornerTracker, extract_corner
+from tests.benchmarks.report import markdown_table, write_section
+
+GROSS_PX = 1.0
+WINDOW_PX = 320
+N_POSES = 12  # per polarity and camera
+N_DISTURBED = 60  # per kind and polarity
+
+
+def _random_pose(cell: SimCell, rng: np.random.Generator) -> np.ndarray:
+    nominal = np.asarray(cell.nominal_tool_pose_mm_deg, float)
+    return nominal + np.r_[rng.uniform(-10, 10, 3), rng.uniform(-2.5, 2.5, 3)]
+
+
+def _window(corner_px: np.ndarray, rng: np.random.Generator) -> tuple[int, int, int, int]:
+    centre = corner_px + rng.uniform(-15, 15, 2)  # where a tracker's last corner would put it
+    return (round(centre[0] - WINDOW_PX / 2), round(centre[1] - WINDOW_PX / 2), WINDOW_PX,
+            WINDOW_PX)
+
+
+def _frames(cell: SimCell, rng: np.random.Generator, n: int, kind: str | None = None):
+    for k in range(n):
+        camera = 1 + k % 4
+        dist = None if kind is None else [sample_disturbance(kind, rng)]
+        yield cell.render(camera=camera, tool_pose_mm_deg=_random_pose(cell, rng),
+                          rng=np.random.default_rng(int(rng.integers(1 << 31))),
+                          disturbances=dist)
+
+
+def _errors(frames, rng: np.random.Generator) -> dict[str, list[float]]:
+    """Error (px, NaN if invalid) of the window and the whole-frame search per frame."""
+    out: dict[str, list[float]] = {"window": [], "full": []}
+    for f in frames:
+        for mode in out:
+            win = _window(f.corner_px, rng) if mode == "window" else None
+            r = extract_corner(f.image, window=win)
+            out[mode].append(float(np.hypot(*(r.corner_px - f.corner_px))) if r.valid
+                             else float("nan"))
+    return out
+
+
+def _accuracy_rows(rng: np.random.Generator) -> list[list[object]]:
+    rows = []
+    cells = {"default (k1=-0.08)": {}, "no distortion": {"intrinsics": Intrinsics(k1=0, k2=0)}}
+    for label, over in cells.items():
+        for pol in ("dark", "bright"):
+            cell = SimCell(replace(SimCellConfig(polarity=pol), **over))
+            errs = _errors(_frames(cell, rng, 4 * N_POSES), rng)
+            for mode, e in errs.items():
+                e = np.asarray(e)
+                ok = e[np.isfinite(e)]
+                rows.append([label, pol, mode, len(e), len(e) - len(ok),
+                             f"{np.sqrt(np.mean(ok**2)):.3f}", f"{ok.max():.3f}"])
+    return rows
+
+
+def _no_corner_frames(rng: np.random.Generator, n: int):
+    h, w = 768, 1024
+    X, Y = np.meshgrid(np.arange(w), np.arange(h))
+    for _ in range(n):
+        a = rng.uniform(0, 2 * np.pi)
+        sd = (X - w / 2 - rng.uniform(-200, 200)) * np.cos(a) + (Y - h / 2) * np.sin(a)
+        base = {"blank": np.full((h, w), rng.uniform(40, 200)),
+                "noise only": rng.uniform(30, 220, (h, w)),
+                "single edge": np.where(sd > 0, 170.0, 35.0),
+                "parallel band": np.where(np.abs(sd) < 40, 35.0, 170.0)}
+        for name, img in base.items():
+            img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.9)
+            img = img + rng.normal(0, 2.0, img.shape)
+            yield name, np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def _no_corner_rows(rng: np.random.Generator) -> list[list[object]]:
+    counts: dict[str, list[int]] = {}
+    for name, img in _no_corner_frames(rng, 10):
+        c = counts.setdefault(name, [0, 0, 0])
+        c[0] += 1
+        c[1] += extract_corner(img).valid
+        c[2] += extract_corner(img, window=(352, 224, WINDOW_PX, WINDOW_PX)).valid
+    return [[name, n, full, win] for name, (n, full, win) in counts.items()]
+
+
+def _time_ms(fn, n: int) -> tuple[float, float]:
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts) * 1e3), float(np.percentile(ts, 95) * 1e3)
+
+
+def _timing_rows(rng: np.random.Generator) -> list[list[object]]:
+    cell = SimCell.default()
+    frames = list(_frames(cell, rng, 8))
+    wins = [_window(f.corner_px, rng) for f in frames]
+    it = iter(range(10**9))
+    rows = []
+    for label, target, fn in [
+            ("window 320x320", 1.0,
+             lambda: (k := next(it) % 8, extract_corner(frames[k].image, window=wins[k]))),
+            ("whole frame", 15.0, lambda: extract_corner(frames[next(it) % 8].image))]:
+        med, p95 = _time_ms(fn, 120)
+        rows.append([label, f"{med:.2f}", f"{p95:.2f}", f"<= {target:g}"])
+    tracker = CornerTracker()
+    nominal = np.asarray(cell.nominal_tool_pose_mm_deg, float)
+    seq = [cell.render(camera=1, tool_pose_mm_deg=nominal + np.r_[0.05 * k, 0, 0, 0, 0, 0],
+                       rng=np.random.default_rng(k)) for k in range(20)]
+    tracker.update(seq[0].image)
+    med, p95 = _time_ms(lambda: tracker.update(seq[next(it) % 20].image), 120)
+    rows.append([f"tracker update (window {tracker.n_window}, full {tracker.n_full})",
+                 f"{med:.2f}", f"{p95:.2f}", "<= 1"])
+    return rows
+
+
+def _disturbance_rows(rng: np.random.Generator) -> list[list[object]]:
+    rows = []
+    for kind in KINDS:
+        stats = {"window": [0, 0, 0], "full": [0, 0, 0]}  # n, gross & valid, invalid
+        for pol in ("dark", "bright"):
+            frames = _frames(SimCell.default(polarity=pol), rng, N_DISTURBED, kind)
+            for mode, errs in _errors(frames, rng).items():
+                e = np.asarray(errs)
+                s = stats[mode]
+                s[0] += len(e)
+                s[1] += int(np.sum(e > GROSS_PX))
+                s[2] += int(np.sum(~np.isfinite(e)))
+        for mode, (n, gross, invalid) in stats.items():
+            rows.append([kind, mode, n, f"{100 * gross / n:.1f} %", f"{100 * invalid / n:.1f} %",
+                         f"{100 * (n - gross - invalid) / n:.1f} %"])
+    return rows
+
+
+def main() -> None:
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(2024)
+    t0 = time.perf_counter()
+    acc = _accuracy_rows(rng)
+    none = _no_corner_rows(rng)
+    timing = _timing_rows(rng)
+    dist = _disturbance_rows(rng)
+    body = "\n\n".join([
+        "Accuracy on undisturbed frames (target: RMS <= 0.05 px, worst <= 0.2 px; error from "
+        "the sim's true intersection of the straight edges; random tool poses within +-10 mm, "
+        "+-2.5 deg; the four cameras):",
+        markdown_table(["cell", "polarity", "search", "frames", "invalid", "RMS px",
+                        "worst px"], acc),
+        "Frames without a corner (target: no valid result), 1024x768:",
+        markdown_table(["frame", "frames", "valid (whole frame)", "valid (window)"], none),
+        "Time per frame, single thread, 1024x768 (ms):",
+        markdown_table(["search", "median", "p95", "target"], timing),
+        f"Disturbances (one kind per frame, default strength, near the corner; gross = valid "
+        f"but > {GROSS_PX:g} px from the truth):",
+        markdown_table(["kind", "search", "frames", "gross & valid", "flagged invalid",
+                        "valid & < 1 px"], dist),
+        f"Benchmark wall time {time.perf_counter() - t0:.0f} s.",
+    ])
+    path = write_section("corners", "Corner extractor", body,
+                         command="python tests/benchmarks/bench_corners.py")
+    print(body)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
