@@ -63,8 +63,9 @@ class PlantedOutliers:
     offset_px: tuple[float, float] = (5.0, 50.0)
 
 
-TRAIN_OUTLIERS = PlantedOutliers()
-"""Fast mode, training: lamp episodes (about a third of the time per camera) and sparks."""
+TRAIN_OUTLIERS = PlantedOutliers(lamp_rate=0.005)
+"""Fast mode, training: lamp episodes (about a fifth of the time per camera, each covering
+2-6 consecutive poses) and sparks on 5 % of the frames."""
 SERVO_OUTLIERS = PlantedOutliers(lamp_rate=0.0, spark_rate=0.02, lost_rate=0.01)
 """Fast mode, servoing: sparks and lost corners (as SERVO_DISTURBANCES for the images)."""
 
@@ -178,6 +179,7 @@ class ScenarioResult:
     servo_holds: int = 0
     servo_rejected_features: int = 0
     modes: list[str] = field(default_factory=list)
+    hold_reasons: dict[str, int] = field(default_factory=dict)
 
     @property
     def converged(self) -> bool:
@@ -252,19 +254,29 @@ def _fit(trainer: Trainer, estimator: str,
 
 
 def _servo(loop: _Loop, servo: ServoController, car_pose: np.ndarray,
-           cycles: int) -> tuple[np.ndarray, list[str], str]:
+           cycles: int) -> tuple[np.ndarray, list, str]:
     def decide(state, f):
         out = servo.step(state.ipoc, f, state.rist_mm_deg, state.rsol_mm_deg)
         return out.rkorr_mm_deg, out
 
-    errors, modes = [], []
+    errors, outs = [], []
     for _ in range(cycles):
         error, out = loop.cycle(decide, car_pose)
         errors.append(error)
-        modes.append(out.mode)
+        outs.append(out)
         if loop.krc.state().status != "running":
-            return np.array(errors), modes, "robot stopped: " + loop.krc.state().stop_reason
-    return np.array(errors), modes, ""
+            return np.array(errors), outs, "robot stopped: " + loop.krc.state().stop_reason
+    return np.array(errors), outs, ""
+
+
+def _reason_counts(outs: list) -> dict[str, int]:
+    """Hold reasons without their numbers ("... condition number 812 > ..." -> one key)."""
+    counts: dict[str, int] = {}
+    for out in outs:
+        if out.mode == "hold":
+            key = out.reason.split(";")[0]
+            counts[key] = counts.get(key, 0) + 1
+    return counts
 
 
 @dataclass
@@ -344,8 +356,8 @@ def run_scenario(*, seed: int = 0,
     feats = _features(cell, vision, seed + 7919, servo_disturbances, servo_outliers)
     loop = _Loop(cell, _krc(cell, krc_config, seed + 1), feats)
     servo = ServoController(model, servo_config)
-    errors, modes, stopped = _servo(loop, servo, cell.car_pose_for_initial_error(e0),
-                                    servo_cycles)
+    errors, outs, stopped = _servo(loop, servo, cell.car_pose_for_initial_error(e0),
+                                   servo_cycles)
     k = cycles_to_converge(errors)
     tail = errors[-steady_cycles:]
     status = stopped or ("converged" if k is not None else "not converged")
@@ -354,4 +366,5 @@ def run_scenario(*, seed: int = 0,
                           steady_max_mm_rad=np.max(np.abs(tail), axis=0),
                           servo_holds=servo.counters.holds,
                           servo_rejected_features=servo.counters.rejected_features,
-                          modes=modes, **common)
+                          modes=[o.mode for o in outs], hold_reasons=_reason_counts(outs),
+                          **common)

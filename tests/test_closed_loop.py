@@ -13,6 +13,7 @@ from common.closed_loop import (
     run_scenario,
     train,
 )
+from common.pose import DOFS, add_correction
 from common.sim import SimCell
 
 
@@ -24,9 +25,17 @@ def training():
 def test_training_takes_the_papers_samples_with_outliers_present(training):
     assert training.trainer.failed == ""
     assert len(training.trainer.samples) == (3 * 21 + 3 * 11) * 3
-    F = np.array([s.features for s in training.trainer.samples])
     cell = SimCell.default()
-    assert np.nanmax(np.abs(F - F.mean(axis=0))) > 20  # planted outliers reached the samples
+    plan = training.trainer.plan
+    off = []
+    for s in training.trainer.samples:
+        offset = np.zeros(6)
+        i = DOFS.index(s.dof)
+        offset[i] = plan.offsets_mm_deg(s.dof)[s.index]
+        truth = cell.true_features(add_correction(cell.nominal_tool_pose_mm_deg, offset))
+        with np.errstate(invalid="ignore"):
+            off.append(np.abs(s.features - truth) > 5.0)
+    assert 5 <= np.sum(off) < 0.4 * np.size(off)  # planted outliers reached the samples
     np.testing.assert_allclose(training.trainer.f_d_px, cell.true_features(), atol=0.1)
 
 
