@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import random
+from pathlib import Path
 
 import msgpack
 import pytest
@@ -274,3 +276,54 @@ def test_nan_allowed_exactly_where_the_protocol_says():
                if "NaN (msgpack float)" in prop["description"]}
     assert allowed == {("CameraCorner", "x"), ("CameraCorner", "y"),
                        ("TrainSample", "features"), ("ServoStatus", "residual")}
+
+
+# ---------------------------------------------------------------------------------------------
+# docs/PROTOCOL.md holds a generated block (field tables + JSON schemas) kept in sync here.
+
+PROTOCOL_MD = Path(__file__).resolve().parents[1] / "docs" / "PROTOCOL.md"
+_BEGIN, _END = "<!-- BEGIN generated schemas -->", "<!-- END generated schemas -->"
+
+
+def _type_name(prop: dict) -> str:
+    t = prop.get("type")
+    if t == "array":
+        item = prop["items"]["type"]
+        return f"[{prop['minItems']}] of {'number or NaN' if 'null' in item else 'number'}"
+    if isinstance(t, list):
+        return "number or NaN"
+    if "enum" in prop:
+        return " \\| ".join(f'"{v}"' for v in prop["enum"])
+    return t
+
+
+def generated_schemas_markdown() -> str:
+    """Field tables and JSON schemas of every message type, from ``json_schema()``."""
+    parts = ["Generated from `common/messages.py` (`json_schema()`); do not edit by hand: "
+             "run `python -m tests.test_messages` to refresh."]
+    for cls in [*MESSAGE_TYPES.values(), Command, Reply]:
+        schema = cls.json_schema()
+        rows = [f"| `{name}` | {_type_name(p)} | {'yes' if name in schema['required'] else 'no'}"
+                f" | {p['description']} |" for name, p in schema["properties"].items()]
+        parts += [f"### {cls.__name__}: `ibvs/<cell>/{cls.KEY}`", "", schema["description"], "",
+                  "| field | type | required | meaning |", "|---|---|---|---|", *rows, "",
+                  "```json", json.dumps(schema, indent=2), "```"]
+    return "\n\n".join(parts[:1]) + "\n\n" + "\n".join(parts[1:])
+
+
+def _doc_block() -> str:
+    return f"{_BEGIN}\n{generated_schemas_markdown()}\n{_END}"
+
+
+def test_protocol_doc_holds_the_current_schemas():
+    text = PROTOCOL_MD.read_text()
+    assert _BEGIN in text and _END in text
+    start, stop = text.index(_BEGIN), text.index(_END) + len(_END)
+    assert text[start:stop] == _doc_block(), "run `python -m tests.test_messages`"
+
+
+if __name__ == "__main__":
+    text = PROTOCOL_MD.read_text()
+    start, stop = text.index(_BEGIN), text.index(_END) + len(_END)
+    PROTOCOL_MD.write_text(text[:start] + _doc_block() + text[stop:])
+    print(f"updated {PROTOCOL_MD}")
