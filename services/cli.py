@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "hold": ("services.control_client", "ask the running fusion-servo to hold the robot"),
     "status": ("services.control_client", "show the running cell's status"),
     "launch": ("services.launch", "start and supervise the services of one host"),
+    "demo": ("services.demo", "the paper's experiment end to end: train, then servo"),
     "zenoh-router": ("services.zrouter", "a Zenoh router for discovery between hosts"),
 }
 

@@ -324,7 +324,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="start a new file after about N MiB")
     parser.add_argument("--rotate-s", type=float, metavar="S",
                         help="start a new file every S seconds")
-    parser.add_argument("--attach-config", metavar="FILE", help="attach the cell config file")
+    parser.add_argument("--attach-config", "--config", dest="attach_config", metavar="FILE",
+                        help="attach the cell config file (--config: the same, as the launcher "
+                             "passes it to every service)")
     parser.add_argument("--attach-model", metavar="FILE", help="attach the Jacobian model file")
     parser.add_argument("--name", default="recorder",
                         help="service name of the liveliness token (default recorder)")
