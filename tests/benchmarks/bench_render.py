@@ -10,6 +10,7 @@ single thread, 1024x768; a well-conditioned 8x6 Jacobian for all six DOF.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -58,7 +59,8 @@ def _timing_rows(cell: SimCell) -> list[list[object]]:
         disturber = Disturber(DISTURBED, seed=1) if disturbed else None
         t = _time_frames_ms(cell, roi_size, disturber, n)
         target = 2.0 if roi_size else 15.0
-        rows.append([label, n, f"{np.median(t):.2f}", f"{np.percentile(t, 95):.2f}",
+        rows.append([label, n, f"{t.min():.2f}", f"{np.median(t):.2f}",
+                     f"{np.percentile(t, 95):.2f}",
                      f"{t.max():.2f}", f"<= {target:g}",
                      "yes" if np.median(t) <= target else "**no**"])
     return rows
@@ -98,11 +100,14 @@ def main() -> None:
     cell = SimCell.default()
     rows = _timing_rows(cell)
     first_ms = _first_use_ms()
-    timing = markdown_table(["render", "frames", "median ms", "p95 ms", "max ms", "target",
-                             "met (median)"], rows)
+    timing = markdown_table(["render", "frames", "min ms", "median ms", "p95 ms", "max ms",
+                             "target", "met (median)"], rows)
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     body = (f"Render time per frame, single thread (`cv2.setNumThreads(1)`), cycling through "
             f"the four cameras at the nominal pose; the roi is centred on the true corner; "
-            f"\"disturbed\" draws from `{DISTURBED}`.\n\n{timing}\n\n"
+            f"\"disturbed\" draws from `{DISTURBED}`. Load average at the end of the run "
+            f"(1, 5, 15 min): {load} on 2 cores; under load the median grows, the minimum "
+            f"stays close to the cost of a render without contention.\n\n{timing}\n\n"
             f"First render of a camera (builds its undistortion and vignetting maps and the "
             f"noise tile, once per camera and cell): {first_ms:.0f} ms.\n\n"
             f"{_jacobian_section(cell)}")
