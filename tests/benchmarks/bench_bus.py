@@ -286,7 +286,9 @@ Pings one at a time, about 1 ms apart, after 50 warm-up pings.
 {markdown_table(["path", "what", "n", "p50 us", "p99 us", "max us"], rows)}
 
 The typed layer's cost is the difference of the two round trips: msgpack encode and
-validation on both sides, a decode + validation in each subscriber callback.
+validation on both sides, a decode + validation in each subscriber callback. The tails (p99,
+max) come from the shared 2-core machine's load (other test runs), not from either layer:
+they change from run to run by several ms, in either direction.
 
 ### Recorder (`ibvs record` as a process, RobotState messages of 220 B)
 
@@ -295,6 +297,8 @@ Publish rate stepped up (one Python publisher process; "max" = as fast as it can
 {markdown_table(["target msg/s", "achieved msg/s", "sent", "recorded", "lost", "seq gaps",
                  "file MiB"], rec_rows)}
 
+The recorder's callback only enqueues (unbounded queue), so "recorded" counts what the
+writer had written when it finished after SIGINT (it drains the queue first).
 Highest achieved rate with zero loss and zero gaps: **{best} msg/s** (the cell at 12 ms
 produces about 7 keys x 83 Hz = 600 msg/s).
 
