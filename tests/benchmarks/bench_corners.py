@@ -79,8 +79,10 @@ def _accuracy_rows(rng: np.random.Generator) -> list[list[object]]:
             for mode, e in errs.items():
                 e = np.asarray(e)
                 ok = e[np.isfinite(e)]
-                rows.append([label, pol, mode, len(e), len(e) - len(ok),
-                             f"{np.sqrt(np.mean(ok**2)):.3f}", f"{ok.max():.3f}"])
+                rms, worst = float(np.sqrt(np.mean(ok**2))), float(ok.max())
+                met = "yes" if rms <= 0.05 and worst <= 0.2 and len(ok) == len(e) else "NO"
+                rows.append([label, pol, mode, len(e), len(e) - len(ok), f"{rms:.3f}",
+                             f"{worst:.3f}", met])
     return rows
 
 
@@ -130,7 +132,8 @@ def _timing_rows(rng: np.random.Generator) -> list[list[object]]:
              lambda: (k := next(it) % 8, extract_corner(frames[k].image, window=wins[k]))),
             ("whole frame", 15.0, lambda: extract_corner(frames[next(it) % 8].image))]:
         med, p95 = _time_ms(fn, 120)
-        rows.append([label, f"{med:.2f}", f"{p95:.2f}", f"<= {target:g}"])
+        rows.append([label, f"{med:.2f}", f"{p95:.2f}", f"<= {target:g}",
+                     "yes" if med <= target else "NO"])
     tracker = CornerTracker()
     nominal = np.asarray(cell.nominal_tool_pose_mm_deg, float)
     seq = [cell.render(camera=1, tool_pose_mm_deg=nominal + np.r_[0.05 * k, 0, 0, 0, 0, 0],
@@ -138,7 +141,7 @@ def _timing_rows(rng: np.random.Generator) -> list[list[object]]:
     tracker.update(seq[0].image)
     med, p95 = _time_ms(lambda: tracker.update(seq[next(it) % 20].image), 120)
     rows.append([f"tracker update (window {tracker.n_window}, full {tracker.n_full})",
-                 f"{med:.2f}", f"{p95:.2f}", "<= 1"])
+                 f"{med:.2f}", f"{p95:.2f}", "<= 1", "yes" if med <= 1.0 else "NO"])
     return rows
 
 
@@ -173,11 +176,16 @@ def main() -> None:
         "the sim's true intersection of the straight edges; random tool poses within +-10 mm, "
         "+-2.5 deg; the four cameras):",
         markdown_table(["cell", "polarity", "search", "frames", "invalid", "RMS px",
-                        "worst px"], acc),
+                        "worst px", "target met"], acc),
+        "The default cell's lens (k1 = -0.08) bends the straight roof edges; the extractor fits "
+        "straight lines beyond the ~80 px rounding and extrapolates them to the corner, so the "
+        "bending shows up as error. The distortion-free rows isolate the extractor. "
+        "(ExtractorParams(edge_model='quadratic') fits the bending instead but amplifies the "
+        "noise more than it removes: worse on these frames.)",
         "Frames without a corner (target: no valid result), 1024x768:",
         markdown_table(["frame", "frames", "valid (whole frame)", "valid (window)"], none),
         "Time per frame, single thread, 1024x768 (ms):",
-        markdown_table(["search", "median", "p95", "target"], timing),
+        markdown_table(["search", "median", "p95", "target", "met (median)"], timing),
         f"Disturbances (one kind per frame, default strength, near the corner; gross = valid "
         f"but > {GROSS_PX:g} px from the truth):",
         markdown_table(["kind", "search", "frames", "gross & valid", "flagged invalid",
