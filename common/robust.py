@@ -1,12 +1,29 @@
-"""Robust straight-line fits for the Jacobian coefficients (paper section 3, eqs. 10-19, Alg. 1).
+"""Robust feature-model fits for the Jacobian coefficients (paper section 3, eqs. 10-19, Alg. 1).
 
-Every coefficient ``J[s, r] = d f_s / d r`` is the slope ``a1`` of a line
-``phi_s(r) = a1 r + a2`` (eq. 10) fitted to the k training samples ``f_s(r_i)`` by minimising
-``E = sum_i rho(g_i)`` (eq. 12) with the Geman-McClure function (eq. 15)::
+Every coefficient ``J[s, r] = d f_s / d r`` is read off a feature model ``phi_s(r)`` fitted to
+the k training samples ``f_s(r_i)`` by minimising ``E = sum_i rho(g_i)`` (eq. 12) with the
+Geman-McClure function (eq. 15)::
 
-    rho(g) = g^2 / (g^2 + sigma),        g_i = f_s(r_i) - a1 r_i - a2   (eq. 13)
+    rho(g) = g^2 / (g^2 + sigma),        g_i = f_s(r_i) - phi_s(r_i)      (eq. 13)
 
 solved by IRLS with the weights of eq. (19), ``z_i = sigma^2 / (g_i^2 + sigma)^2``.
+
+**The feature model** (``degree``). ``degree=1`` is the paper's line, eq. (10)::
+
+    phi_s(r) = a1 r + a2                       J[s, r] = a1
+
+``degree=2`` adds the curvature of the feature along the sweep::
+
+    phi_s(r) = a1 r + a2 + a3 r^2              J[s, r] = a1 = d phi_s / d r at r = 0
+
+(r = 0 is the nominal pose, where the servo linearises). The paper's line assumes a volume
+small enough for f to be linear in r. At the paper's own ranges it is not, for the rotations:
+a point at radius R from the rotation axis moves ``R sin(theta) ~ R theta`` but also
+``R (1 - cos theta) ~ R theta^2 / 2`` sideways, i.e. ``theta / 2 = 2.2 %`` of the displacement
+at +-2.5 deg, plus perspective. For a ~100 px sweep that is 1-3 px at the sweep's ends, tens of
+times the extractor's noise, and the GM line then calls the ends outliers. The parabola is the
+next term of the same Taylor expansion; for a sweep symmetric about r = 0 its ``r^2`` column is
+orthogonal to ``r``, so a1's precision is not diluted (the remaining bias is the cubic term).
 
 **Units of sigma.** ``g`` is in px, so ``sigma`` is in **px^2**. With the feature extractor's
 noise ``sigma_n`` (px) we write ``sigma = (c * sigma_n)^2``; ``c = 3.79`` gives 95 % Gaussian
@@ -15,17 +32,20 @@ sigma_n^2``, gives only 44 %).
 
 **The start.** The paper starts IRLS from least squares (all ``z_i = 1``); that start is
 captured by clustered outliers (a lamp that stays on for several poses at one end of the
-sweep), see ``shared/design/ESTIMATION.md``. ``method="gm"`` starts instead from the two-point
-line with the lowest GM cost over all pairs of sample poses (a high-breakdown start), then runs
-the paper's IRLS. ``"gm-paper"`` is the paper's method as printed, ``"ls"`` ordinary least
+sweep), see ``shared/design/ESTIMATION.md``. ``method="gm"`` starts instead from the exact
+model through a minimal subset of sample poses with the lowest GM cost (a high-breakdown
+start): over all pairs of poses for the line, over all triples for the parabola (per-pose
+medians when r repeats; a fixed-seed subsample beyond ``max_pairs`` / ``max_triples``), then
+runs the paper's IRLS. ``"gm-paper"`` is the paper's method as printed, ``"ls"`` ordinary least
 squares; both are here for comparison.
 
 **Automatic sigma** (``sigma=None``): the noise ``sigma_n`` is estimated from the data, pooled
 over every line of the call: a least-median-of-squares pass gives a first scale, a robust fit
 with it gives residuals, and ``sigma_n = 1.4826 * median |g|`` over the residuals with
-``z > 0.5`` (corrected for the two fitted parameters), floored at ``noise_floor_px``.
+``z > 0.5`` (corrected for the fitted parameters), floored at ``noise_floor_px``. With
+``degree=2`` these residuals are curvature-free, so the curvature is not mistaken for noise.
 
-**Support test** (section 4): a line is accepted when its support ``sum_i z_i`` reaches
+**Support test** (section 4): a fit is accepted when its support ``sum_i z_i`` reaches
 ``support_fraction * E[z] * n_valid``, where ``E[z]`` follows the ``c`` in force.
 
 Everything is vectorised over the lines (columns of F): no Python loop over features.
@@ -35,10 +55,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 METHODS: tuple[str, ...] = ("gm", "gm-paper", "ls")
+DEGREES: tuple[int, ...] = (1, 2)
+"""Feature models: 1 the paper's line (eq. 10), 2 the line plus a curvature term."""
 GM_C_DEFAULT = 3.79
 """``sigma = (c * sigma_n)^2`` with this c gives the GM estimator 95 % Gaussian efficiency."""
 MAD_TO_STD = 1.4826
@@ -78,17 +101,20 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class LineFit:
-    """Result of :func:`fit_lines` for m lines fitted to k samples (arrays are read-only).
+    """Result of :func:`fit_lines` for m features fitted to k samples (arrays are read-only).
 
-    ``slope`` (m,) is ``a1`` (px per unit of r; NaN when no line can be fitted, e.g. all
-    samples missing), ``intercept`` (m,) is ``a2`` (px, the line at r = 0), ``weights``
-    (k, m) the final IRLS weights z (0 for a missing sample), ``residuals`` (k, m)
-    ``g = f - (a1 r + a2)`` in px (NaN where missing), ``support`` (m,) ``sum z``,
-    ``support_threshold`` (m,) and ``expected_weight`` (m,) the test's ``alpha E[z] n_valid``
-    and ``E[z]``, ``accepted`` (m,) the support test's verdict (also False for too few valid
-    samples or a fit that did not converge), ``sigma`` (m,) the GM scale used (px^2; NaN for
-    "ls"), ``iterations`` (m,) IRLS iterations, ``converged`` (m,), ``n_valid`` (m,) finite
-    samples, ``noise_px`` the pooled robust estimate of the extractor's noise sigma_n (px).
+    The model is ``phi(r) = slope r + intercept + curvature r^2`` (``curvature`` is 0 for
+    ``degree=1``, the paper's line). ``slope`` (m,) is ``a1 = d phi / d r`` at r = 0, the
+    Jacobian coefficient (px per unit of r; NaN when no model can be fitted, e.g. all samples
+    missing), ``intercept`` (m,) is ``a2`` (px, phi at r = 0), ``curvature`` (m,) ``a3`` (px
+    per unit of r squared), ``weights`` (k, m) the final IRLS weights z (0 for a missing
+    sample), ``residuals`` (k, m) ``g = f - phi(r)`` in px (NaN where missing), ``support``
+    (m,) ``sum z``, ``support_threshold`` (m,) and ``expected_weight`` (m,) the test's
+    ``alpha E[z] n_valid`` and ``E[z]``, ``accepted`` (m,) the support test's verdict (also
+    False for too few valid samples or a fit that did not converge), ``sigma`` (m,) the GM
+    scale used (px^2; NaN for "ls"), ``iterations`` (m,) IRLS iterations, ``converged`` (m,),
+    ``n_valid`` (m,) finite samples, ``noise_px`` the pooled robust estimate of the extractor's
+    noise sigma_n (px), ``degree`` the feature model's degree.
     """
 
     slope: np.ndarray
@@ -106,9 +132,13 @@ class LineFit:
     noise_px: float
     sigma_source: str
     method: str
+    curvature: np.ndarray | None = None
+    degree: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("slope", "intercept", "weights", "residuals", "support",
+        if self.curvature is None:
+            object.__setattr__(self, "curvature", np.zeros_like(self.slope))
+        for name in ("slope", "intercept", "curvature", "weights", "residuals", "support",
                      "support_threshold", "expected_weight", "accepted", "sigma", "iterations",
                      "converged", "n_valid"):
             object.__setattr__(self, name, _readonly(getattr(self, name)))
@@ -127,12 +157,32 @@ class LineFit:
 @dataclass(frozen=True)
 class _Options:
     method: str
+    degree: int
     c: float
     noise_floor_px: float
     support_fraction: float
     min_valid: int
     max_iter: int
     max_pairs: int
+    max_triples: int
+
+    @property
+    def n_params(self) -> int:
+        return self.degree + 1
+
+    @property
+    def max_subsets(self) -> int:
+        """Cap on the start's candidate subsets (pairs for a line, triples for a parabola)."""
+        return self.max_pairs if self.degree == 1 else self.max_triples
+
+
+class _Poly(NamedTuple):
+    """Per column (M,) or per candidate and column (P, M): ``phi = slope u + icpt + curv u^2``
+    in the stack's centred coordinates ``u = r - r_mean`` (px, ``f - f_ref``)."""
+
+    slope: np.ndarray
+    icpt: np.ndarray
+    curv: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -151,7 +201,8 @@ class _Stack:
 
 # ----------------------------------------------------------------------------- validation
 
-def _check_group(r: np.ndarray, F: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray]:
+def _check_group(r: np.ndarray, F: np.ndarray, where: str,
+                 degree: int = 1) -> tuple[np.ndarray, np.ndarray]:
     r = np.asarray(r, dtype=float)
     F = np.asarray(F, dtype=float)
     if r.ndim != 1:
@@ -163,29 +214,37 @@ def _check_group(r: np.ndarray, F: np.ndarray, where: str) -> tuple[np.ndarray, 
         raise ValueError(f"{where}F has no columns: pass at least one feature")
     if not np.all(np.isfinite(r)):
         raise ValueError(f"{where}r must be finite (NaN marks a missing feature in F, not in r)")
-    if np.unique(r).size < 2:
-        raise ValueError(f"{where}r needs at least two distinct values to fit a line, got "
-                         f"{np.unique(r).size}")
+    need = degree + 1
+    if np.unique(r).size < need:
+        model = "a line" if degree == 1 else "a parabola (degree=2; use degree=1 for a line)"
+        raise ValueError(f"{where}r needs at least {('two', 'three')[degree - 1]} distinct "
+                         f"values to fit {model}, got {np.unique(r).size}")
     if np.any(np.isinf(F)):
         raise ValueError(f"{where}F contains +-inf; mark a missing measurement with NaN")
     return r, F
 
 
-def _options(method: str, c: float, noise_floor_px: float, support_fraction: float,
-             min_valid: int, max_iter: int, max_pairs: int) -> _Options:
+def _options(method: str, degree: int, c: float, noise_floor_px: float,
+             support_fraction: float, min_valid: int, max_iter: int, max_pairs: int,
+             max_triples: int) -> _Options:
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if isinstance(degree, bool) or degree not in DEGREES:
+        raise ValueError(f"degree must be 1 (the paper's line, eq. 10) or 2 (line plus "
+                         f"curvature), got {degree!r}")
     checks = {"c": (c, c > 0), "noise_floor_px": (noise_floor_px, noise_floor_px > 0),
               "support_fraction": (support_fraction, 0 <= support_fraction <= 1),
               "min_valid": (min_valid, min_valid >= 2), "max_iter": (max_iter, max_iter >= 1),
-              "max_pairs": (max_pairs, max_pairs >= 1)}
+              "max_pairs": (max_pairs, max_pairs >= 1),
+              "max_triples": (max_triples, max_triples >= 1)}
     for name, (value, ok) in checks.items():
         if not ok:
             raise ValueError(f"{name}={value!r} is out of range (c, noise_floor_px > 0; "
                              "0 <= support_fraction <= 1; min_valid >= 2; max_iter, "
-                             "max_pairs >= 1)")
-    return _Options(method, float(c), float(noise_floor_px), float(support_fraction),
-                    int(min_valid), int(max_iter), int(max_pairs))
+                             "max_pairs, max_triples >= 1)")
+    return _Options(method, int(degree), float(c), float(noise_floor_px),
+                    float(support_fraction), int(min_valid), int(max_iter), int(max_pairs),
+                    int(max_triples))
 
 
 def _sigma_columns(sigma: object, sizes: Sequence[tuple[int, int]]) -> np.ndarray | None:
@@ -264,70 +323,153 @@ def _stack(groups: Sequence[tuple[np.ndarray, np.ndarray]]) -> _Stack:
 
 # ----------------------------------------------------------------------------- starts
 
-def _pairs(u: int, max_pairs: int) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs i < j of u anchors; a deterministic subsample when there are > max_pairs."""
-    i, j = np.triu_indices(u, k=1)
-    if i.size > max_pairs:
-        keep = np.sort(np.random.default_rng(0).choice(i.size, max_pairs, replace=False))
-        i, j = i[keep], j[keep]
-    return i, j
+class _Anchors(NamedTuple):
+    """Anchor points (U, m) of columns that share the same U distinct poses (centred)."""
+
+    AR: np.ndarray
+    AF: np.ndarray
+
+    @property
+    def ok(self) -> np.ndarray:
+        return np.isfinite(self.AF) & np.isfinite(self.AR)
 
 
-def _pair_lines(st: _Stack, pairs: tuple[np.ndarray, np.ndarray]):
-    """Lines through every anchor pair: slope, icpt (P, M), |residuals| (P, U, M), ok (P, M).
+def _subsets(u: int, size: int, cap: int) -> np.ndarray:
+    """Index tuples i < j (< l) of u anchors, (P, size), in lexicographic order; a fixed-seed
+    subsample of ``cap`` of them when there are more."""
+    a = np.arange(u)
+    if size == 2:
+        idx = np.column_stack(np.triu_indices(u, k=1))
+    else:
+        idx = np.column_stack(np.nonzero((a[:, None, None] < a[None, :, None])
+                                         & (a[None, :, None] < a[None, None, :])))
+    if idx.shape[0] > cap:
+        keep = np.sort(np.random.default_rng(0).choice(idx.shape[0], cap, replace=False))
+        idx = idx[keep]
+    return idx
 
-    Residuals at missing anchors are returned as 0; the caller masks them with ``_anchor_ok``.
-    """
-    i, j = pairs
-    dr = st.AR[j] - st.AR[i]
+
+def _pair_lines(A: _Anchors, idx: np.ndarray) -> tuple[_Poly, np.ndarray]:
+    """The line through each anchor pair (P, m): ``slope = (f_j - f_i) / (r_j - r_i)``."""
+    i, j = idx.T
+    dr = A.AR[j] - A.AR[i]
     with np.errstate(invalid="ignore", divide="ignore"):
-        slope = (st.AF[j] - st.AF[i]) / dr
+        slope = (A.AF[j] - A.AF[i]) / dr
         ok = np.isfinite(slope) & (np.abs(dr) > 0)
     slope = np.where(ok, slope, 0.0)
-    icpt = np.where(ok, st.AF[i] - slope * st.AR[i], 0.0)
-    g = slope[:, None] * np.nan_to_num(st.AR)[None]      # in place below: (P, U, M) is large
-    np.subtract(np.nan_to_num(st.AF)[None], g, out=g)
-    g -= icpt[:, None]
-    return slope, icpt, np.abs(g, out=g), ok
+    icpt = np.where(ok, A.AF[i] - slope * A.AR[i], 0.0)
+    return _Poly(slope, icpt, np.zeros_like(slope)), ok
 
 
-def _anchor_ok(st: _Stack) -> np.ndarray:
-    return np.isfinite(st.AF) & np.isfinite(st.AR)
+def _triple_parabolas(A: _Anchors, idx: np.ndarray) -> tuple[_Poly, np.ndarray]:
+    """The parabola through each anchor triple (P, m), by Newton's divided differences.
 
-
-def _choose(slope, icpt, cost, ok) -> tuple[np.ndarray, np.ndarray]:
-    """Per column, the candidate line of least cost (0, 0 when no candidate is usable)."""
-    cost = np.where(ok, cost, np.inf)
-    best = np.argmin(cost, axis=0)[None]
-    found = np.isfinite(np.take_along_axis(cost, best, 0)[0])
-    pick = lambda a: np.where(found, np.take_along_axis(a, best, 0)[0], 0.0)  # noqa: E731
-    return pick(slope), pick(icpt)
-
-
-def _gm_pair_start(st: _Stack, sigma: np.ndarray, max_pairs: int):
-    """High-breakdown start: per line, the anchor-pair line with the lowest GM cost (eq. 12).
-
-    ``cost = sum_u rho(g_u) = n_valid - sigma * sum_u 1 / (g_u^2 + sigma)`` over the valid
-    anchors; n_valid and sigma are the same for every pair of a line, so the pair with the
-    largest ``sum_u 1 / (g_u^2 + sigma)`` wins. Computed in place on the (P, U, M) block.
+    ``d1 = (f_j - f_i) / (r_j - r_i)``, ``d2 = (f_l - f_j) / (r_l - r_j)``, ``curv = (d2 - d1)
+    / (r_l - r_i)``; ``phi(r) = f_i + d1 (r - r_i) + curv (r - r_i)(r - r_j)``, i.e. slope
+    ``d1 - curv (r_i + r_j)`` and intercept ``f_i - d1 r_i + curv r_i r_j``.
     """
-    slope, icpt, g, ok = _pair_lines(st, _pairs(st.AR.shape[0], max_pairs))
+    (ri, rj, rl), (fi, fj, fl) = A.AR[idx.T], A.AF[idx.T]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d1 = (fj - fi) / (rj - ri)
+        curv = ((fl - fj) / (rl - rj) - d1) / (rl - ri)
+        slope = d1 - curv * (ri + rj)
+        icpt = fi - d1 * ri + curv * ri * rj
+        ok = np.isfinite(slope) & np.isfinite(icpt) & np.isfinite(curv)
+    zero = lambda a: np.where(ok, a, 0.0)  # noqa: E731
+    return _Poly(zero(slope), zero(icpt), zero(curv)), ok
+
+
+def _candidate_residuals(A: _Anchors, cand: _Poly, degree: int) -> np.ndarray:
+    """``|AF - phi(AR)|`` for every candidate (P, U, m), computed in one (P, U, m) block.
+
+    ``A`` must have its missing anchors zeroed (``np.nan_to_num``); the cost masks them.
+    The parabola is evaluated in Horner form, ``((curv r + slope) r + icpt)``.
+    """
+    AR, AF = A.AR[None], A.AF[None]
+    if degree == 1:
+        g = cand.slope[:, None] * AR
+        np.subtract(AF, g, out=g)
+        g -= cand.icpt[:, None]
+    else:
+        g = cand.curv[:, None] * AR
+        g += cand.slope[:, None]
+        g *= AR
+        g += cand.icpt[:, None]
+        np.subtract(AF, g, out=g)
+    return np.abs(g, out=g)
+
+
+def _gm_cost(g: np.ndarray, ok: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """GM cost up to a per-column constant (eq. 12), (P, m): ``-sum_u 1 / (g_u^2 + sigma)``.
+
+    ``sum_u rho(g_u) = n_valid - sigma * sum_u 1 / (g_u^2 + sigma)`` over the valid anchors,
+    and n_valid and sigma are the same for every candidate of a column. In place on g.
+    """
     np.square(g, out=g)
     g += sigma
     np.reciprocal(g, out=g)
-    score = np.einsum("pum,um->pm", g, _anchor_ok(st).astype(float))
-    return _choose(slope, icpt, -score, ok)
+    return -np.einsum("pum,um->pm", g, ok.astype(float))
 
 
-def _lmeds_start(st: _Stack, max_pairs: int):
-    """Scale-free start: per line, the anchor-pair line with the least median |g| (LMedS)."""
-    slope, icpt, g, ok = _pair_lines(st, _pairs(st.AR.shape[0], max_pairs))
-    valid = _anchor_ok(st)
-    np.copyto(g, np.inf, where=~valid[None])
+def _median_cost(g: np.ndarray, ok: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """LMedS cost (P, m): the median |g_u| over the valid anchors (sigma unused)."""
+    np.copyto(g, np.inf, where=~ok[None])
     g.sort(axis=1)
-    mid = np.clip((valid.sum(axis=0) - 1) // 2, 0, None)[None, None, :]
-    cost = np.take_along_axis(g, np.broadcast_to(mid, (g.shape[0], 1, g.shape[2])), 1)[:, 0]
-    return _choose(slope, icpt, cost, ok)
+    mid = np.clip((ok.sum(axis=0) - 1) // 2, 0, None)[None, None, :]
+    return np.take_along_axis(g, np.broadcast_to(mid, (g.shape[0], 1, g.shape[2])), 1)[:, 0]
+
+
+def _anchor_blocks(st: _Stack, by_poses: bool) -> list[tuple[np.ndarray, _Anchors]]:
+    """Columns grouped by their number U of distinct poses, with their anchors (U, m).
+
+    ``by_poses=False``: one block of all columns, NaN-padded to the largest U (the line's
+    start has always been computed this way; its pairs are cheap).
+    """
+    n = np.isfinite(st.AR).sum(axis=0)
+    if not by_poses:
+        n = np.full_like(n, st.AR.shape[0])
+    return [(cols, _Anchors(st.AR[:u, cols], st.AF[:u, cols]))
+            for u in np.unique(n) for cols in [np.flatnonzero(n == u)]]
+
+
+def _choose(cand: _Poly, cost: np.ndarray, ok: np.ndarray) -> _Poly:
+    """Per column, the candidate of least cost (all zero when no candidate is usable)."""
+    cost = np.where(ok, cost, np.inf)
+    best = np.argmin(cost, axis=0)[None]
+    found = np.isfinite(np.take_along_axis(cost, best, 0)[0])
+    return _Poly(*(np.where(found, np.take_along_axis(a, best, 0)[0], 0.0) for a in cand))
+
+
+def _best_subset_model(st: _Stack, o: _Options, cap: int, cost, sigma: np.ndarray) -> _Poly:
+    """High-breakdown start: per column, the exact model through a minimal subset of anchors
+    (a pair for the line, a triple for the parabola) of least ``cost``.
+
+    For the parabola, columns are handled in blocks of equal U (a rotation sweep's columns do
+    not pay for a translation sweep's triples); candidates go in chunks of ~2^15 residuals
+    (cache-sized).
+    """
+    out = _Poly(*(np.zeros(st.AR.shape[1]) for _ in range(3)))
+    build = _pair_lines if o.degree == 1 else _triple_parabolas
+    for cols, A in _anchor_blocks(st, by_poses=o.degree == 2):
+        cand, ok = build(A, _subsets(A.AR.shape[0], o.n_params, cap))
+        A0, step = _Anchors(*map(np.nan_to_num, A)), max(1, 2**15 // A.AR.size)
+        costs = [cost(_candidate_residuals(A0, _Poly(*(a[p:p + step] for a in cand)), o.degree),
+                      A.ok, sigma[cols]) for p in range(0, ok.shape[0], step)]
+        best = _choose(cand, np.concatenate(costs), ok)
+        for whole, part in zip(out, best, strict=True):
+            whole[cols] = part
+    return out
+
+
+def _gm_subset_start(st: _Stack, sigma: np.ndarray, o: _Options) -> _Poly:
+    """The minimal-subset model with the lowest GM cost (eq. 12) per column."""
+    return _best_subset_model(st, o, o.max_subsets, _gm_cost, sigma)
+
+
+def _lmeds_start(st: _Stack, o: _Options) -> _Poly:
+    """Scale-free start: the minimal-subset model with the least median |g| per column."""
+    return _best_subset_model(st, o, max(1, o.max_subsets // 4), _median_cost,
+                              np.zeros(st.AR.shape[1]))
 
 
 # ----------------------------------------------------------------------------- IRLS
@@ -346,66 +488,112 @@ def _wls(Rc: np.ndarray, Fc: np.ndarray, Z: np.ndarray):
     return (s0 * t1 - s1 * t0) / safe, (s2 * t0 - s1 * t1) / safe, ok
 
 
-def _irls(st: _Stack, sigma: np.ndarray, slope: np.ndarray, icpt: np.ndarray, max_iter: int):
-    """The paper's IRLS (Alg. 1) from (slope, icpt): alternate z (eq. 19) and the WLS line.
+def _wls_parabola(Rc: np.ndarray, Fc: np.ndarray, Z: np.ndarray):
+    """Closed-form weighted LS parabola ``f = b2 + b1 r + b3 r^2`` per column (eq. 18, fixed z).
 
-    Columns stop once the fitted line moves less than 1e-7 sqrt(sigma) px over the r range and
-    no weight changes by more than 1e-7. Returns slope, icpt, Z (k, M), iterations, converged.
+    In ``u = r / span`` (span = max |r| of the column, for conditioning) the normal equations
+    are ``S [b2 b1' b3']^T = [T0 T1 T2]^T`` with the Hankel matrix ``S_ij = sum z u^(i+j)``
+    and ``T_p = sum z u^p f``, solved by the adjugate (Cramer's rule); then ``b1 = b1' / span``,
+    ``b3 = b3' / span^2``. Returns slope, intercept, curvature (M,) and the solvable mask.
+    """
+    span = np.max(np.abs(Rc), axis=0)
+    span = np.where(span > 0, span, 1.0)
+    U = Rc / span
+    ZU = Z * U
+    ZU2 = ZU * U
+    s0, s1, s2, s3, s4 = Z.sum(0), ZU.sum(0), ZU2.sum(0), (ZU2 * U).sum(0), (ZU2 * U * U).sum(0)
+    t0, t1, t2 = (Z * Fc).sum(0), (ZU * Fc).sum(0), (ZU2 * Fc).sum(0)
+    c00, c01, c02 = s2 * s4 - s3 * s3, s2 * s3 - s1 * s4, s1 * s3 - s2 * s2
+    c11, c12, c22 = s0 * s4 - s2 * s2, s1 * s2 - s0 * s3, s0 * s2 - s1 * s1
+    det = s0 * c00 + s1 * c01 + s2 * c02
+    ok = det > 1e-12 * np.maximum(s0 * s2 * s4, 1e-300)
+    safe = np.where(ok, det, 1.0)
+    b2 = (c00 * t0 + c01 * t1 + c02 * t2) / safe
+    b1 = (c01 * t0 + c11 * t1 + c12 * t2) / safe
+    b3 = (c02 * t0 + c12 * t1 + c22 * t2) / safe
+    return b1 / span, b2, b3 / np.square(span), ok
+
+
+def _fit_poly(Rc: np.ndarray, Fc: np.ndarray, Z: np.ndarray,
+              degree: int) -> tuple[_Poly, np.ndarray]:
+    """Weighted LS model of the given degree per column: (_Poly (M,), solvable mask (M,))."""
+    if degree == 1:
+        slope, icpt, ok = _wls(Rc, Fc, Z)
+        return _Poly(slope, icpt, np.zeros_like(slope)), ok
+    *coef, ok = _wls_parabola(Rc, Fc, Z)
+    return _Poly(*coef), ok
+
+
+def _model_residuals(Rc: np.ndarray, Fc: np.ndarray, p: _Poly) -> np.ndarray:
+    """``g = f - (slope r + icpt + curv r^2)`` (k, M) in the centred coordinates (eq. 13)."""
+    return Fc - p.slope * Rc - p.icpt - p.curv * Rc * Rc
+
+
+def _irls(st: _Stack, sigma: np.ndarray, start: _Poly, degree: int, max_iter: int):
+    """The paper's IRLS (Alg. 1) from ``start``: alternate z (eq. 19) and the WLS model.
+
+    Columns stop once the fitted model moves less than 1e-7 sqrt(sigma) px over the r range
+    and no weight changes by more than 1e-7. Returns the model, Z (k, M), iterations,
+    converged.
     """
     Rc, Fc = np.where(st.valid, st.R, 0.0), np.where(st.valid, st.F, 0.0)
     span = np.max(np.abs(Rc), axis=0)
-    Z = np.where(st.valid, gm_weight(Fc - slope * Rc - icpt, sigma), 0.0)
-    iters = np.zeros(slope.shape, dtype=int)
-    done = np.zeros(slope.shape, dtype=bool)
+    cur = start
+    Z = np.where(st.valid, gm_weight(_model_residuals(Rc, Fc, cur), sigma), 0.0)
+    iters = np.zeros(cur.slope.shape, dtype=int)
+    done = np.zeros(cur.slope.shape, dtype=bool)
     for _ in range(max_iter):
-        a1, a2, ok = _wls(Rc, Fc, Z)
-        step = np.abs(a1 - slope) * span + np.abs(a2 - icpt)
+        new, ok = _fit_poly(Rc, Fc, Z, degree)
+        step = (np.abs(new.slope - cur.slope) * span + np.abs(new.icpt - cur.icpt)
+                + np.abs(new.curv - cur.curv) * span * span)
         move = ok & ~done
-        slope, icpt = np.where(move, a1, slope), np.where(move, a2, icpt)
-        Zn = np.where(st.valid, gm_weight(Fc - slope * Rc - icpt, sigma), 0.0)
+        cur = _Poly(*(np.where(move, a, b) for a, b in zip(new, cur, strict=True)))
+        Zn = np.where(st.valid, gm_weight(_model_residuals(Rc, Fc, cur), sigma), 0.0)
         dz = np.max(np.abs(Zn - Z), axis=0)
         Z = np.where(done, Z, Zn)
         iters += ~done
         done |= ~ok | ((step <= _XTOL * np.sqrt(sigma)) & (dz <= _ZTOL))
         if done.all():
             break
-    converged = done & _wls(Rc, Fc, Z)[2]
-    return slope, icpt, Z, iters, converged
+    converged = done & _fit_poly(Rc, Fc, Z, degree)[1]
+    return cur, Z, iters, converged
 
 
 # ----------------------------------------------------------------------------- scale
 
-def _pooled_noise_px(G: np.ndarray, mask: np.ndarray, floor_px: float) -> float:
+def _pooled_noise_px(G: np.ndarray, mask: np.ndarray, floor_px: float,
+                     n_params: int = 2) -> float:
     """``sigma_n = 1.4826 median |g|`` over the masked residuals of all lines, floored.
 
-    The factor ``sqrt(N / (N - 2 L))`` (N residuals, L lines) undoes the shrinkage of
-    residuals by the two fitted parameters per line.
+    The factor ``sqrt(N / (N - p L))`` (N residuals, L lines, p fitted parameters per line)
+    undoes the shrinkage of residuals by the fit.
     """
     g = np.abs(G[mask])
     lines = int(np.sum(mask.any(axis=0)))
-    if g.size <= 2 * lines:
+    if g.size <= n_params * lines:
         return floor_px
-    est = MAD_TO_STD * float(np.median(g)) * np.sqrt(g.size / (g.size - 2 * lines))
+    est = MAD_TO_STD * float(np.median(g)) * np.sqrt(g.size / (g.size - n_params * lines))
     return max(est, floor_px)
 
 
-def _residuals(st: _Stack, slope: np.ndarray, icpt: np.ndarray) -> np.ndarray:
-    return np.where(st.valid, st.F - slope * st.R - icpt, np.nan)
+def _residuals(st: _Stack, p: _Poly) -> np.ndarray:
+    return np.where(st.valid, _model_residuals(st.R, st.F, p), np.nan)
 
 
 def _auto_sigma(st: _Stack, o: _Options):
     """Automatic scale pooled over all lines: LMedS scale -> GM fit -> scale of its inliers.
 
-    Returns (sigma (M,), noise_px, slope, icpt) where the last two are the robust fit made on
-    the way, a good start for the final IRLS.
+    Returns (sigma (M,), noise_px, model) where the model is the robust fit made on the way,
+    a good start for the final IRLS.
     """
-    s0, i0 = _lmeds_start(st, max(1, o.max_pairs // 4))
-    n0 = _pooled_noise_px(_residuals(st, s0, i0), st.valid, o.noise_floor_px)
-    sigma0 = np.full(s0.shape, (o.c * n0) ** 2)
-    s1, i1 = _gm_pair_start(st, sigma0, o.max_pairs)
-    s1, i1, Z, _, _ = _irls(st, sigma0, s1, i1, o.max_iter)
-    noise = _pooled_noise_px(_residuals(st, s1, i1), st.valid & (Z > 0.5), o.noise_floor_px)
-    return np.full(s0.shape, (o.c * noise) ** 2), noise, s1, i1
+    p0 = _lmeds_start(st, o)
+    n0 = _pooled_noise_px(_residuals(st, p0), st.valid, o.noise_floor_px, o.n_params)
+    sigma0 = np.full(p0.slope.shape, (o.c * n0) ** 2)
+    p1 = _gm_subset_start(st, sigma0, o)
+    p1, Z, _, _ = _irls(st, sigma0, p1, o.degree, o.max_iter)
+    noise = _pooled_noise_px(_residuals(st, p1), st.valid & (Z > 0.5), o.noise_floor_px,
+                             o.n_params)
+    return np.full(p0.slope.shape, (o.c * noise) ** 2), noise, p1
 
 
 # ----------------------------------------------------------------------------- assembly
@@ -423,58 +611,73 @@ def _support_test(st: _Stack, Z: np.ndarray, sigma: np.ndarray, noise_px: float,
     return n_valid, support, expected, threshold, accepted
 
 
-def _ls(st: _Stack):
-    """Ordinary least squares on the valid samples: slope, icpt, solvable mask (M,)."""
-    return _wls(np.where(st.valid, st.R, 0.0), np.where(st.valid, st.F, 0.0),
-                st.valid.astype(float))
+def _ls(st: _Stack, degree: int) -> tuple[_Poly, np.ndarray]:
+    """Ordinary least squares on the valid samples: model, solvable mask (M,)."""
+    return _fit_poly(np.where(st.valid, st.R, 0.0), np.where(st.valid, st.F, 0.0),
+                     st.valid.astype(float), degree)
 
 
 def _fit_stack(st: _Stack, sigma: np.ndarray | None, o: _Options):
     """All lines of the stack by the chosen method; returns the per-column result arrays."""
     M = st.F.shape[1]
     if o.method == "ls":
-        slope, icpt, conv = _ls(st)
-        noise = _pooled_noise_px(_residuals(st, slope, icpt), st.valid, o.noise_floor_px)
-        return (slope, icpt, st.valid.astype(float), np.ones(M, int), conv,
-                np.full(M, np.nan), noise, "none (least squares)")
+        p, conv = _ls(st, o.degree)
+        noise = _pooled_noise_px(_residuals(st, p), st.valid, o.noise_floor_px, o.n_params)
+        return (p, st.valid.astype(float), np.ones(M, int), conv, np.full(M, np.nan), noise,
+                "none (least squares)")
     start, noise, source = None, None, "given"
     if sigma is None:
-        sigma, noise, *start = _auto_sigma(st, o)
+        sigma, noise, start = _auto_sigma(st, o)
         source = (f"auto: sigma = ({o.c:g} * {noise:.4g} px)^2, noise pooled over {M} lines, "
                   f"floor {o.noise_floor_px:g} px")
     if o.method == "gm-paper":
-        start = _ls(st)[:2]
+        start = _ls(st, o.degree)[0]
     elif start is None:
-        start = _gm_pair_start(st, sigma, o.max_pairs)
-    slope, icpt, Z, iters, conv = _irls(st, sigma, *start, o.max_iter)
+        start = _gm_subset_start(st, sigma, o)
+    p, Z, iters, conv = _irls(st, sigma, start, o.degree, o.max_iter)
     if noise is None:
-        noise = _pooled_noise_px(_residuals(st, slope, icpt), st.valid & (Z > 0.5),
-                                 o.noise_floor_px)
-    return slope, icpt, Z, iters, conv, sigma, noise, source
+        noise = _pooled_noise_px(_residuals(st, p), st.valid & (Z > 0.5), o.noise_floor_px,
+                                 o.n_params)
+    return p, Z, iters, conv, sigma, noise, source
+
+
+def _uncentred(st: _Stack, p: _Poly) -> _Poly:
+    """The model in the caller's r and f: ``phi(r) = a1 r + a2 + a3 r^2`` about r = 0.
+
+    From ``b1 u + b2 + b3 u^2`` with ``u = r - m``, ``f = phi + f_ref``: ``a1 = b1 - 2 b3 m``
+    (the slope at r = 0), ``a2 = b2 + f_ref - b1 m + b3 m^2``, ``a3 = b3``.
+    """
+    m = st.r_mean
+    return _Poly(p.slope - 2.0 * p.curv * m, p.icpt + st.f_ref - p.slope * m + p.curv * m * m,
+                 p.curv)
 
 
 def _split(st: _Stack, arrays, o: _Options) -> list[LineFit]:
-    slope, icpt, Z, iters, conv, sigma, noise, source = arrays
+    p, Z, iters, conv, sigma, noise, source = arrays
     n_valid, support, expected, threshold, accepted = _support_test(st, Z, sigma, noise,
                                                                     conv, o)
-    fitted = _wls(np.where(st.valid, st.R, 0.0), np.where(st.valid, st.F, 0.0), Z)[2]
-    slope = np.where(fitted, slope, np.nan)    # no line through < 2 weighted distinct r
-    G = _residuals(st, slope, icpt)
-    intercept = icpt + st.f_ref - slope * st.r_mean
+    fitted = _fit_poly(np.where(st.valid, st.R, 0.0), np.where(st.valid, st.F, 0.0), Z,
+                       o.degree)[1]
+    p = p._replace(slope=np.where(fitted, p.slope, np.nan))  # < degree+1 weighted distinct r
+    G = _residuals(st, p)
+    out = _uncentred(st, p)
+    curv = np.where(fitted, out.curv, np.nan) if o.degree == 2 else out.curv
     fits, col = [], 0
     for k, m in st.sizes:
         c = slice(col, col + m)
-        fits.append(LineFit(slope[c], intercept[c], Z[:k, c], G[:k, c], support[c],
+        fits.append(LineFit(out.slope[c], out.icpt[c], Z[:k, c], G[:k, c], support[c],
                             threshold[c], expected[c], accepted[c], sigma[c], iters[c],
-                            conv[c], n_valid[c], float(noise), source, o.method))
+                            conv[c], n_valid[c], float(noise), source, o.method, curv[c],
+                            o.degree))
         col += m
     return fits
 
 
 def fit_line_groups(groups: Sequence[tuple[np.ndarray, np.ndarray]], sigma: object = None, *,
-                    method: str = "gm", c: float = GM_C_DEFAULT, noise_floor_px: float = 0.01,
-                    support_fraction: float = 0.5, min_valid: int = 5, max_iter: int = 100,
-                    max_pairs: int = 300) -> list[LineFit]:
+                    method: str = "gm", degree: int = 1, c: float = GM_C_DEFAULT,
+                    noise_floor_px: float = 0.01, support_fraction: float = 0.5,
+                    min_valid: int = 5, max_iter: int = 100, max_pairs: int = 300,
+                    max_triples: int = 1540) -> list[LineFit]:
     """:func:`fit_lines` for several groups ``(r_g (k_g,), F_g (k_g, m_g))`` in one pass.
 
     The groups (e.g. the six DOFs of a Jacobian) may differ in r and k; they are fitted
@@ -482,41 +685,51 @@ def fit_line_groups(groups: Sequence[tuple[np.ndarray, np.ndarray]], sigma: obje
     float (px^2) for every line, or one float / (m_g,) array per group. Returns one
     :class:`LineFit` per group, in order.
     """
-    o = _options(method, c, noise_floor_px, support_fraction, min_valid, max_iter, max_pairs)
+    o = _options(method, degree, c, noise_floor_px, support_fraction, min_valid, max_iter,
+                 max_pairs, max_triples)
     if len(groups) == 0:
         raise ValueError("groups is empty: pass at least one (r, F) pair")
-    checked = [_check_group(r, F, f"group {n}: " if len(groups) > 1 else "")
+    checked = [_check_group(r, F, f"group {n}: " if len(groups) > 1 else "", o.degree)
                for n, (r, F) in enumerate(groups)]
     st = _stack(checked)
     return _split(st, _fit_stack(st, _sigma_columns(sigma, st.sizes), o), o)
 
 
 def fit_lines(r: np.ndarray, F: np.ndarray, sigma: float | np.ndarray | None = None, *,
-              method: str = "gm", c: float = GM_C_DEFAULT, noise_floor_px: float = 0.01,
-              support_fraction: float = 0.5, min_valid: int = 5, max_iter: int = 100,
-              max_pairs: int = 300) -> LineFit:
-    """Fit ``F[:, s] ~ slope[s] * r + intercept[s]`` for every column s (eqs. 10-19).
+              method: str = "gm", degree: int = 1, c: float = GM_C_DEFAULT,
+              noise_floor_px: float = 0.01, support_fraction: float = 0.5, min_valid: int = 5,
+              max_iter: int = 100, max_pairs: int = 300, max_triples: int = 1540) -> LineFit:
+    """Fit ``F[:, s] ~ phi_s(r)`` for every column s (eqs. 10-19) and test its support.
+
+    ``degree=1``: ``phi_s(r) = a1 r + a2``, the paper's line (eq. 10). ``degree=2``:
+    ``phi_s(r) = a1 r + a2 + a3 r^2``, for sweeps long enough to curve (the module docstring
+    explains why rotations over the paper's +-2.5 deg do). Either way the Jacobian coefficient
+    is ``slope = a1 = d phi_s / d r`` at r = 0, the nominal pose; ``curvature`` is a3.
 
     Parameters
     ----------
-    r : (k,) displacements along one DOF (mm or rad); values may repeat (several frames per
-        pose); must be finite with at least two distinct values.
+    r : (k,) displacements along one DOF (mm or rad) from the nominal pose; values may repeat
+        (several frames per pose); must be finite with at least degree + 1 distinct values.
     F : (k, m) features in px at each r; NaN marks a missing measurement.
     sigma : GM scale in px^2, ``rho(g) = g^2/(g^2+sigma)``: None (automatic, pooled over the
         m lines: ``(c * sigma_n)^2`` with the estimated noise sigma_n), a float, or (m,).
-    method : "gm" (GM-IRLS from the best-GM-cost pair line, the default), "gm-paper" (GM-IRLS
-        from least squares, as printed in the paper; with sigma=None it gets the same
-        automatic sigma) or "ls" (ordinary least squares).
+    method : "gm" (GM-IRLS from the best-GM-cost exact model through 2 (degree 1) or 3
+        (degree 2) poses, the default), "gm-paper" (GM-IRLS from least squares, as printed in
+        the paper; with sigma=None it gets the same automatic sigma) or "ls" (least squares).
+    degree : 1 (the paper's line, the default here) or 2 (line plus curvature).
     c : tuning constant for the automatic sigma (3.79: 95 % efficiency).
     noise_floor_px : floor on the estimated sigma_n (the extractor's stated precision), px.
     support_fraction : alpha of the support test ``sum z >= alpha E[z] n_valid``.
     min_valid : a line with fewer finite samples is not accepted (no exception).
     max_iter : IRLS iteration cap; a line that has not converged by then is not accepted.
-    max_pairs : cap on the candidate pairs of the start; beyond it a fixed-seed subsample.
+    max_pairs, max_triples : cap on the start's candidate pairs (degree 1) or triples
+        (degree 2) of distinct poses; beyond it a fixed-seed subsample. 1540 = all triples
+        of up to 22 poses.
 
-    Raises ValueError for mismatched shapes, non-finite r, fewer than two distinct r, inf in F,
-    a bad sigma or an unknown method.
+    Raises ValueError for mismatched shapes, non-finite r, too few distinct r, inf in F, a bad
+    sigma, an unknown method or degree.
     """
-    return fit_line_groups([(r, F)], sigma, method=method, c=c, noise_floor_px=noise_floor_px,
-                           support_fraction=support_fraction, min_valid=min_valid,
-                           max_iter=max_iter, max_pairs=max_pairs)[0]
+    return fit_line_groups([(r, F)], sigma, method=method, degree=degree, c=c,
+                           noise_floor_px=noise_floor_px, support_fraction=support_fraction,
+                           min_valid=min_valid, max_iter=max_iter, max_pairs=max_pairs,
+                           max_triples=max_triples)[0]
