@@ -147,7 +147,16 @@ def test_rotation_by_duration_finishes_each_file(tmp_path):
             while time.monotonic() < t_end:
                 sent.append(pub.put(_state(len(sent))).encode())
                 time.sleep(0.01)
-            assert poll_until(lambda: len(list(tmp_path.glob("rot-*.mcap"))) >= 2, TIMEOUT_S)
+            def all_written() -> bool:
+                finished = list(tmp_path.glob("rot-*.mcap"))
+                files = finished + list(tmp_path.glob("rot-*.mcap.tmp"))
+                try:
+                    total = sum(len(read_recording(f)) for f in files)
+                except FileNotFoundError:  # a .tmp renamed while we looked
+                    return False
+                return len(finished) >= 2 and total == len(sent)
+
+            assert poll_until(all_written, TIMEOUT_S)  # before the stop, or it is in flight
     finally:
         code, text = stop(proc)
     assert code == 0, text
