@@ -219,6 +219,10 @@ class Recorder:
         """The Zenoh callback: stamp the receive time and enqueue; nothing else."""
         self._queue.put((str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
 
+    @property
+    def started(self) -> bool:
+        return self._thread.ident is not None
+
     def start(self) -> None:
         self._thread.start()
 
@@ -369,14 +373,15 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     stop = install_signal_handlers()
     recorder = Recorder(cfg)
-    recorder.start()
     try:
         with Bus(args.cell, args.name, bus_config_from_args(args), alive=False) as bus:
+            recorder.start()  # only once the session is open: no empty file on a bus error
             bus.subscribe_raw("**", recorder.enqueue)
             bus.declare_alive()  # ready only once the subscriber is declared
             log.info("recording ibvs/%s/** to %s", args.cell, cfg.path_for(0))
             stop.wait()
-    finally:
-        recorder.stop()
+    finally:  # the bus is closed first: nothing is enqueued after the writer's last item
+        if recorder.started:
+            recorder.stop()
     _report(recorder)
     return 0
