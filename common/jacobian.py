@@ -1,12 +1,16 @@
 """The trained image Jacobian: build it from training sweeps, judge it, solve with it, store it.
 
 Paper section 3: for each DOF r in (x, y, z, a, b, c) the robot visits k poses along r and
-every feature s gives one robust line ``f_s(r) = J[s, r] r + intercept[s, r]`` (eq. 10; fitted
-by :mod:`common.robust`). The 8x6 matrix ``J = d f / d [x y z a b c]`` (eq. 9) is in px/mm for
-x, y, z and px/rad for a, b, c. The servo needs the pose error that explains a feature error
-``e = f - f_d`` (eqs. 4, 6): ``dx = J+ e``, with ``J+`` the Moore-Penrose pseudo-inverse from the
-SVD ``J = U S V^T``, ``J+ = V S^-1 U^T``. (Eq. 7 as printed lacks the inverse in its first case;
-for m = 8 > d = 6 the SVD gives ``(J^T J)^-1 J^T`` without forming ``J^T J``.)
+every feature s gives one robust fit (:mod:`common.robust`) of the feature model
+``f_s(r) = J[s, r] r + intercept[s, r] + curvature[s, r] r^2``: the paper's line (eq. 10) with
+``degree=1``, plus the curvature term with ``degree=2`` (the default; the paper's +-2.5 deg
+rotation sweeps curve by 1-3 px, see :mod:`common.robust`). Either way ``J[s, r]`` is the slope
+``d f_s / d r`` at the nominal pose r = 0. The 8x6 matrix ``J = d f / d [x y z a b c]`` (eq. 9)
+is in px/mm for x, y, z and px/rad for a, b, c. The servo needs the pose error that explains a
+feature error ``e = f - f_d`` (eqs. 4, 6): ``dx = J+ e``, with ``J+`` the Moore-Penrose
+pseudo-inverse from the SVD ``J = U S V^T``, ``J+ = V S^-1 U^T``. (Eq. 7 as printed lacks the
+inverse in its first case; for m = 8 > d = 6 the SVD gives ``(J^T J)^-1 J^T`` without forming
+``J^T J``.)
 
 The model predicts its own positioning precision: with independent feature noise sigma_n px,
 ``Cov(dx) = sigma_n^2 J+ J+^T``, so DOF i's standard deviation is ``sigma_n sqrt((J+ J+^T)_ii)``.
@@ -66,7 +70,9 @@ class JacobianModel:
     ``n_valid``, ``n_rejected`` (8, 6) valid and down-weighted (z < 0.5) samples per
     coefficient; ``weights`` {dof: (k, 8)} final IRLS weights; ``feature_noise_px`` the
     estimated extractor noise; ``task``, ``created`` (ISO 8601 or None), ``training``,
-    ``recording``, ``method``. Derived from J: ``singular_values`` (6,), ``condition_number``,
+    ``recording``, ``method``; ``degree`` the feature model (1: the paper's line, 2: with
+    curvature) and ``curvature`` (8, 6) its ``a3`` in px/mm^2 | px/rad^2 (zeros for degree 1).
+    Derived from J: ``singular_values`` (6,), ``condition_number``,
     ``pinv`` (6, 8) and ``predicted_precision_mm_rad`` (6,) (1-sigma, mm and rad).
     """
 
@@ -87,13 +93,17 @@ class JacobianModel:
     training: Mapping[str, Any] = field(default_factory=dict)
     recording: str | None = None
     method: str = "gm"
+    curvature: np.ndarray | None = None
+    degree: int = 1
     singular_values: np.ndarray = field(init=False)
     condition_number: float = field(init=False)
     pinv: np.ndarray = field(init=False)
     predicted_precision_mm_rad: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
-        for name in ("J", "intercept", "sigma", "support", "support_threshold"):
+        if self.curvature is None:
+            object.__setattr__(self, "curvature", np.zeros((_N_F, _N_D)))
+        for name in ("J", "intercept", "curvature", "sigma", "support", "support_threshold"):
             object.__setattr__(self, name, _readonly(getattr(self, name)))
         for name in ("accepted",):
             object.__setattr__(self, name, _readonly(getattr(self, name), bool))
@@ -234,15 +244,26 @@ def _stack_fits(fits: list[LineFit], attr: str) -> np.ndarray:
 def build_model(samples: Mapping[str, tuple[np.ndarray, np.ndarray]], *, task: str,
                 sigma: float | np.ndarray | None = None, method: str = "gm",
                 f_d: np.ndarray | None = None, training: dict | None = None,
-                recording: str | None = None, created: str | None = None) -> JacobianModel:
+                recording: str | None = None, created: str | None = None,
+                degree: int = 2) -> JacobianModel:
     """Fit the 48 coefficients of J from the six training sweeps and check the result.
 
     ``samples[dof] = (r (k,), F (k, 8))``: r in mm (x, y, z) or rad (a, b, c) from the nominal
     pose, F the features in px (NaN where a corner was not found). ``sigma`` (px^2): None
-    (automatic, pooled over all 48 lines), a float, or (8, 6). ``f_d``: the nominal features;
+    (automatic, pooled over all 48 fits), a float, or (8, 6). ``f_d``: the nominal features;
     default the median of the samples at r == 0, else of the intercepts. ``created``: ISO 8601
-    time (this pure function reads no clock). Raises :class:`ModelRejected` when a coefficient
-    fails the support test or J is singular / badly conditioned, ValueError for bad input.
+    time (this pure function reads no clock).
+
+    ``degree``: the feature model ``f_s(r) = a1 r + a2 + a3 r^2`` with ``J[s, r] = a1``, the
+    slope at r = 0. The default 2 because over the paper's own ranges the features are not
+    linear: a +-2.5 deg rotation moves a corner ~100 px and bends its track by
+    ``R theta^2 / 2`` (1-3 px at the ends, 25-75x the extractor noise), which a line plus GM
+    with sigma from the extractor noise calls outliers (and the support test then refuses the
+    model); for a sweep symmetric about r = 0 the extra term costs a1 no precision.
+    ``degree=1`` is the paper's line (eq. 10) exactly.
+
+    Raises :class:`ModelRejected` when a coefficient fails the support test or J is singular /
+    badly conditioned, ValueError for bad input.
     """
     if not isinstance(task, str) or not task.strip():
         raise ValueError("task must be a non-empty name, e.g. 'sunroof'")
@@ -253,7 +274,7 @@ def build_model(samples: Mapping[str, tuple[np.ndarray, np.ndarray]], *, task: s
             raise ValueError(f"created must be an ISO 8601 time such as "
                              f"'2024-05-01T12:00:00+00:00', got {created!r}") from None
     groups = _checked_samples(samples)
-    fits = fit_line_groups(groups, _sigma_groups(sigma), method=method)
+    fits = fit_line_groups(groups, _sigma_groups(sigma), method=method, degree=degree)
     J, intercept, accepted = (_stack_fits(fits, a) for a in ("slope", "intercept", "accepted"))
     model = JacobianModel(
         J=J, intercept=intercept, f_d=_nominal_features(groups, intercept, accepted, f_d),
@@ -264,7 +285,7 @@ def build_model(samples: Mapping[str, tuple[np.ndarray, np.ndarray]], *, task: s
         weights={d: f.weights for d, f in zip(DOFS, fits, strict=True)},
         feature_noise_px=fits[0].noise_px, task=task, created=created,
         training={"sweeps": _sweeps(groups), **(training or {})}, recording=recording,
-        method=method)
+        method=method, curvature=_stack_fits(fits, "curvature"), degree=degree)
     problems = model.problems()
     if problems:
         raise ModelRejected(f"Jacobian model for task {task!r} rejected: "
@@ -281,12 +302,28 @@ def _cell(model: JacobianModel, s: int, j: int) -> str:
             f"{model.support_threshold[s, j]:4.1f}, {model.n_rejected[s, j]} out){flag}")
 
 
+def _model_line(model: JacobianModel) -> str:
+    """The feature model, and for degree 2 the largest bend ``|a3| r_max^2`` over the sweeps."""
+    if model.degree == 1:
+        return "feature model: line f = a1 r + a2 (paper eq. 10), J = a1"
+    sweeps = model.training.get("sweeps", {})
+    reach = np.array([max(map(abs, sweeps.get(d, {}).get("range", [np.nan]))) for d in DOFS])
+    bend = np.abs(model.curvature) * np.square(reach)
+    text = "feature model: f = a1 r + a2 + a3 r^2, J = a1 (slope at r = 0)"
+    if not np.isfinite(bend).any():
+        return text
+    s, j = np.unravel_index(np.nanargmax(bend), bend.shape)
+    return (text + f"; largest bend a3 r^2 at a sweep's end {bend[s, j]:.3g} px "
+            f"(DOF {DOFS[j]}, {FEATURES[s]})")
+
+
 def _report(model: JacobianModel) -> str:
     prec = ", ".join(f"{d} {p:.3g} {UNITS[d]}"
                      for d, p in zip(DOFS, model.predicted_precision_mm_rad, strict=True))
     lines = [
         f"Jacobian model, task {model.task!r}, method {model.method}, created "
         f"{model.created or 'unknown'}, recording {model.recording or 'none'}",
+        _model_line(model),
         f"sigma: {model.sigma_source}; estimated feature noise {model.feature_noise_px:.4g} px",
         "singular values: " + ", ".join(f"{v:.4g}" for v in model.singular_values)
         + f"; condition number {model.condition_number:.4g}",
@@ -320,8 +357,8 @@ def _jsonable(a: Any) -> Any:
 def _to_dict(m: JacobianModel) -> dict[str, Any]:
     d: dict[str, Any] = {"format": FORMAT, "task": m.task, "created": m.created,
                          "dofs": list(DOFS), "features": list(FEATURES), "units": dict(UNITS),
-                         "method": m.method}
-    for name in ("J", "intercept", "f_d", "sigma"):
+                         "method": m.method, "degree": m.degree}
+    for name in ("J", "intercept", "curvature", "f_d", "sigma"):
         d[name] = getattr(m, name)
     d["sigma_source"] = m.sigma_source
     d["feature_noise_px"] = m.feature_noise_px
@@ -378,10 +415,19 @@ def _check_header(d: Mapping[str, Any]) -> None:
         raise UserError(f"model file dofs must be {list(DOFS)}, got {d.get('dofs')!r}")
 
 
+def _degree(d: Mapping[str, Any]) -> int:
+    """``degree`` (1 or 2); a file without it predates the curvature term: degree 1."""
+    v = d.get("degree", 1)
+    if isinstance(v, bool) or v not in (1, 2):
+        raise UserError(f"model file field 'degree' must be 1 or 2, got {v!r}")
+    return int(v)
+
+
 def _from_dict(d: Mapping[str, Any]) -> JacobianModel:
     _check_header(d)
     shape = (_N_F, _N_D)
     noise = _array(d, "feature_noise_px", ())
+    curvature = _array(d, "curvature", shape) if "curvature" in d else None
     model = JacobianModel(
         J=_array(d, "J", shape), intercept=_array(d, "intercept", shape),
         f_d=_array(d, "f_d", (_N_F,)), sigma=_array(d, "sigma", shape),
@@ -391,7 +437,8 @@ def _from_dict(d: Mapping[str, Any]) -> JacobianModel:
         n_rejected=_array(d, "n_rejected", shape, int), weights=_weights(d),
         feature_noise_px=float(noise), task=_text(d, "task"),
         created=_text(d, "created", optional=True), training=d.get("training") or {},
-        recording=_text(d, "recording", optional=True), method=_text(d, "method"))
+        recording=_text(d, "recording", optional=True), method=_text(d, "method"),
+        curvature=curvature, degree=_degree(d))
     stored = _array(d, "singular_values", (_N_D,))
     if not np.allclose(stored, model.singular_values, rtol=1e-6, equal_nan=True):
         raise UserError("model file is damaged: its singular_values do not match its J")

@@ -42,7 +42,8 @@ squares; both are here for comparison.
 **Automatic sigma** (``sigma=None``): the noise ``sigma_n`` is estimated from the data, pooled
 over every line of the call: a least-median-of-squares pass gives a first scale, a robust fit
 with it gives residuals, and ``sigma_n = 1.4826 * median |g|`` over the residuals with
-``z > 0.5`` (corrected for the fitted parameters), floored at ``noise_floor_px``. With
+``z > 0.5`` (corrected for the fitted parameters: globally for the line, by each residual's
+leverage for the parabola), floored at ``noise_floor_px``. With
 ``degree=2`` these residuals are curvature-free, so the curvature is not mistaken for noise.
 
 **Support test** (section 4): a fit is accepted when its support ``sum_i z_i`` reaches
@@ -529,12 +530,37 @@ def _model_residuals(Rc: np.ndarray, Fc: np.ndarray, p: _Poly) -> np.ndarray:
     return Fc - p.slope * Rc - p.icpt - p.curv * Rc * Rc
 
 
+def _moved_px(a: _Poly, b: _Poly, span: np.ndarray) -> np.ndarray:
+    """How far model a is from b over the r range, px: ``|d slope| span + |d icpt| + |d curv|
+    span^2`` (M,)."""
+    return (np.abs(a.slope - b.slope) * span + np.abs(a.icpt - b.icpt)
+            + np.abs(a.curv - b.curv) * span * span)
+
+
+def _aitken(Rc: np.ndarray, Fc: np.ndarray, valid: np.ndarray, sigma: np.ndarray, cur: _Poly,
+            new: _Poly, ratio: np.ndarray) -> _Poly:
+    """Accelerated IRLS step for the parabola, safeguarded by the GM cost (eq. 12).
+
+    Where the IRLS steps shrink geometrically with ratio q (0.5 < q < 0.995: a slow, linear
+    phase, seen on 11-pose sweeps with q ~ 0.9), the fixed point is about ``new + q / (1 - q)
+    (new - cur)`` (Aitken). That jump is taken only where its GM cost is below the plain
+    step's, so the cost still decreases at every iteration as in plain IRLS.
+    """
+    gain = np.where((ratio > 0.5) & (ratio < 0.995), ratio / (1.0 - ratio), 0.0)
+    jump = _Poly(*(n + gain * (n - c) for n, c in zip(new, cur, strict=True)))
+    cost = lambda p: np.sum(np.where(valid, gm_rho(_model_residuals(Rc, Fc, p), sigma),  # noqa
+                                     0.0), axis=0)
+    use = (gain > 0) & (cost(jump) < cost(new))
+    return _Poly(*(np.where(use, j, n) for j, n in zip(jump, new, strict=True)))
+
+
 def _irls(st: _Stack, sigma: np.ndarray, start: _Poly, degree: int, max_iter: int):
     """The paper's IRLS (Alg. 1) from ``start``: alternate z (eq. 19) and the WLS model.
 
     Columns stop once the fitted model moves less than 1e-7 sqrt(sigma) px over the r range
-    and no weight changes by more than 1e-7. Returns the model, Z (k, M), iterations,
-    converged.
+    and no weight changes by more than 1e-7. For the parabola the steps are accelerated
+    (:func:`_aitken`); the line is the paper's plain iteration. Returns the model, Z (k, M),
+    iterations, converged.
     """
     Rc, Fc = np.where(st.valid, st.R, 0.0), np.where(st.valid, st.F, 0.0)
     span = np.max(np.abs(Rc), axis=0)
@@ -542,10 +568,14 @@ def _irls(st: _Stack, sigma: np.ndarray, start: _Poly, degree: int, max_iter: in
     Z = np.where(st.valid, gm_weight(_model_residuals(Rc, Fc, cur), sigma), 0.0)
     iters = np.zeros(cur.slope.shape, dtype=int)
     done = np.zeros(cur.slope.shape, dtype=bool)
+    last = np.full(cur.slope.shape, np.inf)
     for _ in range(max_iter):
         new, ok = _fit_poly(Rc, Fc, Z, degree)
-        step = (np.abs(new.slope - cur.slope) * span + np.abs(new.icpt - cur.icpt)
-                + np.abs(new.curv - cur.curv) * span * span)
+        step = _moved_px(new, cur, span)
+        if degree == 2:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                new = _aitken(Rc, Fc, st.valid, sigma, cur, new, step / last)
+            last, step = step, _moved_px(new, cur, span)
         move = ok & ~done
         cur = _Poly(*(np.where(move, a, b) for a, b in zip(new, cur, strict=True)))
         Zn = np.where(st.valid, gm_weight(_model_residuals(Rc, Fc, cur), sigma), 0.0)
@@ -580,20 +610,51 @@ def _residuals(st: _Stack, p: _Poly) -> np.ndarray:
     return np.where(st.valid, _model_residuals(st.R, st.F, p), np.nan)
 
 
+def _leverage(Rc: np.ndarray, Z: np.ndarray, degree: int) -> np.ndarray:
+    """Hat-matrix diagonal of the weighted LS fit, (k, M): ``h_i = z_i x_i^T (X^T Z X)^-1 x_i``
+    with ``x_i = [1, u_i, .., u_i^degree]``, ``u = r / span``; a residual's variance is
+    ``(1 - h_i) sigma_n^2``. Columns whose system is singular get h = 0."""
+    span = np.max(np.abs(Rc), axis=0)
+    X = (Rc / np.where(span > 0, span, 1.0))[..., None] ** np.arange(degree + 1)
+    S = np.einsum("km,kmi,kmj->mij", Z, X, X)
+    ok = np.linalg.det(S) > 1e-12 * np.maximum(np.prod(np.diagonal(S, 0, 1, 2), axis=1), 1e-300)
+    S_inv = np.linalg.inv(np.where(ok[:, None, None], S, np.eye(degree + 1)))
+    return np.where(ok, Z * np.einsum("kmi,mij,kmj->km", X, S_inv, X), 0.0)
+
+
+def _fit_noise_px(st: _Stack, p: _Poly, Z: np.ndarray, mask: np.ndarray, o: _Options) -> float:
+    """The pooled noise of a weighted fit's residuals (masked), corrected for the fit.
+
+    Line: the global factor of :func:`_pooled_noise_px` (kept as it always was). Parabola:
+    each residual is standardised by ``sqrt(1 - h_i)``, h the leverage in the LS fit to the
+    masked samples (:func:`_leverage`), because an
+    11-pose parabola's ends have leverage ~0.5 and the global factor leaves sigma_n ~16 % low.
+    """
+    G = _residuals(st, p)
+    if o.degree == 1:
+        return _pooled_noise_px(G, mask, o.noise_floor_px, o.n_params)
+    h = _leverage(np.where(st.valid, st.R, 0.0), mask.astype(float), o.degree)
+    return _pooled_noise_px(G / np.sqrt(np.clip(1.0 - h, 1e-3, None)), mask,
+                            o.noise_floor_px, 0)
+
+
 def _auto_sigma(st: _Stack, o: _Options):
     """Automatic scale pooled over all lines: LMedS scale -> GM fit -> scale of its inliers.
 
     Returns (sigma (M,), noise_px, model) where the model is the robust fit made on the way,
-    a good start for the final IRLS.
+    a good start for the final IRLS. The parabola makes a second GM pass at the refined scale:
+    its LMedS scale is ~30 % low (3 of 11 residuals of an exact triple are zero), and the
+    first pass's z > 0.5 cut at that scale truncates the inliers (measured on straight sweeps:
+    sigma_n 15 % low after one pass, 9 % after two, like the line's 10 % after its one).
     """
-    p0 = _lmeds_start(st, o)
-    n0 = _pooled_noise_px(_residuals(st, p0), st.valid, o.noise_floor_px, o.n_params)
-    sigma0 = np.full(p0.slope.shape, (o.c * n0) ** 2)
-    p1 = _gm_subset_start(st, sigma0, o)
-    p1, Z, _, _ = _irls(st, sigma0, p1, o.degree, o.max_iter)
-    noise = _pooled_noise_px(_residuals(st, p1), st.valid & (Z > 0.5), o.noise_floor_px,
-                             o.n_params)
-    return np.full(p0.slope.shape, (o.c * noise) ** 2), noise, p1
+    p = _lmeds_start(st, o)
+    noise = _pooled_noise_px(_residuals(st, p), st.valid, o.noise_floor_px, o.n_params)
+    p = _gm_subset_start(st, np.full(p.slope.shape, (o.c * noise) ** 2), o)
+    for _ in range(1 if o.degree == 1 else 2):
+        p, Z, _, _ = _irls(st, np.full(p.slope.shape, (o.c * noise) ** 2), p, o.degree,
+                           o.max_iter)
+        noise = _fit_noise_px(st, p, Z, st.valid & (Z > 0.5), o)
+    return np.full(p.slope.shape, (o.c * noise) ** 2), noise, p
 
 
 # ----------------------------------------------------------------------------- assembly
@@ -622,7 +683,7 @@ def _fit_stack(st: _Stack, sigma: np.ndarray | None, o: _Options):
     M = st.F.shape[1]
     if o.method == "ls":
         p, conv = _ls(st, o.degree)
-        noise = _pooled_noise_px(_residuals(st, p), st.valid, o.noise_floor_px, o.n_params)
+        noise = _fit_noise_px(st, p, st.valid.astype(float), st.valid, o)
         return (p, st.valid.astype(float), np.ones(M, int), conv, np.full(M, np.nan), noise,
                 "none (least squares)")
     start, noise, source = None, None, "given"
@@ -636,8 +697,7 @@ def _fit_stack(st: _Stack, sigma: np.ndarray | None, o: _Options):
         start = _gm_subset_start(st, sigma, o)
     p, Z, iters, conv = _irls(st, sigma, start, o.degree, o.max_iter)
     if noise is None:
-        noise = _pooled_noise_px(_residuals(st, p), st.valid & (Z > 0.5), o.noise_floor_px,
-                                 o.n_params)
+        noise = _fit_noise_px(st, p, Z, st.valid & (Z > 0.5), o)
     return p, Z, iters, conv, sigma, noise, source
 
 
