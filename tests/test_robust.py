@@ -274,3 +274,156 @@ def test_permuting_samples_permutes_weights_only(seed, rnd):
 def test_bad_input_raises_value_error_saying_what_is_wrong(r, F, sigma, kw, message):
     with pytest.raises(ValueError, match=message):
         fit_lines(r, F, sigma, **kw)
+
+
+# ----------------------------------------------------------------------------- degree 2
+
+R11_RAD = np.radians(np.arange(-2.5, 2.51, 0.5))     # the paper's rotation sweep: 11 poses
+
+
+def curved(seed: int, m: int = 8, r: np.ndarray = R11_RAD, bend_px=(1.0, 3.0),
+           noise_px: float = NOISE_PX):
+    """Rotation-like sweeps: slopes 1000..2500 px/rad, bent by 1..3 px at the sweep's ends
+    (``a3 r_max^2``, the R theta^2 / 2 of a +-2.5 deg rotation), plus Gaussian noise."""
+    rng = np.random.default_rng(seed)
+    slope = rng.uniform(1000.0, 2500.0, m) * rng.choice([-1.0, 1.0], m)
+    curv = rng.uniform(*bend_px, m) * rng.choice([-1.0, 1.0], m) / np.max(np.abs(r)) ** 2
+    F = (rng.uniform(100.0, 600.0, m) + np.outer(r, slope) + np.outer(r * r, curv)
+         + rng.normal(0.0, noise_px, (r.size, m)))
+    return rng, slope, curv, F
+
+
+def straight_groups(seed: int):
+    """Three translation-like sweeps (21 poses, 2..20 px/mm): what the curved lines are pooled
+    with in a Jacobian."""
+    return [(R21, lines(seed + n)[3]) for n in range(3)]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_curved_sweeps_fail_the_line_with_sigma_from_the_noise_and_fit_the_parabola(seed):
+    _, slope, curv, F = curved(seed)
+    line = fit_lines(R11_RAD, F, SIGMA)
+    assert not line.accepted.all(), "the bent ends should have been called outliers"
+    fit = fit_lines(R11_RAD, F, SIGMA, degree=2)
+    assert fit.accepted.all() and fit.degree == 2
+    assert rel_err(fit, slope).max() < 0.003
+    np.testing.assert_allclose(fit.curvature, curv, rtol=0.1)
+    assert np.all(fit.weights > 0.1)                   # no inlier was called an outlier
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_pooled_with_straight_sweeps_the_parabola_passes_and_the_line_is_refused(seed):
+    groups = [*straight_groups(10 * seed), (R11_RAD, curved(seed)[3])]
+    slope = curved(seed)[1]
+    line = fit_line_groups(groups)[-1]                 # the live failure: support test
+    assert line.accepted.sum() <= 4
+    fits = fit_line_groups(groups, degree=2)
+    assert all(f.accepted.all() for f in fits)
+    assert rel_err(fits[-1], slope).max() < 0.003
+    assert fits[-1].noise_px == pytest.approx(NOISE_PX, rel=0.2)   # curvature is not noise
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_curved_sweep_with_a_lamp_at_one_end_and_sparks(seed):
+    r = np.repeat(R11_RAD, 3)                          # 3 frames per pose, k = 33
+    rng, slope, _, F = curved(seed, r=r)
+    lamp = np.flatnonzero(r >= R11_RAD[8])             # the last 3 poses, every frame
+    sparks = np.array([4, 13])                         # single frames
+    F[lamp] += rng.uniform(5.0, 10.0, F.shape[1])
+    F[sparks] -= 20.0
+    bad = np.concatenate([lamp, sparks])
+    line = fit_lines(r, F)
+    assert rel_err(line, slope).max() > 0.02 or not line.accepted.all()
+    fit = fit_lines(r, F, degree=2)
+    assert fit.accepted.all()
+    assert_planted(fit, bad)
+    # The best any estimator can do: least squares on the true inliers. With the lamp on the
+    # last 3 poses its slope's noise is ~0.9 px/rad (0.09 % of 1000 px/rad), so the truth
+    # gets a 5-sd margin and the oracle the 0.3 % target.
+    inl = np.setdiff1d(np.arange(r.size), bad)
+    oracle = np.polyfit(r[inl], F[inl], 2)[1]
+    assert np.abs(fit.slope / oracle - 1).max() < 0.003
+    assert rel_err(fit, slope).max() < 0.005
+
+
+def test_parabola_on_straight_lines_matches_the_line_within_the_noise():
+    _, slope, _, F = lines(20, m=16)
+    a, b = fit_lines(R21, F), fit_lines(R21, F, degree=2)
+    slope_sd = NOISE_PX / np.sqrt(np.sum(R21**2))      # LS slope's standard deviation
+    assert np.all(np.abs(b.slope - a.slope) < 2 * slope_sd)
+    assert rel_err(b, slope).max() < 0.003
+    curv_sd = NOISE_PX / np.sqrt(np.sum((R21**2 - np.mean(R21**2)) ** 2))
+    assert np.all(np.abs(b.curvature) < 4 * curv_sd)
+    assert b.accepted.all() and np.all(a.curvature == 0) and a.degree == 1
+    assert b.noise_px == pytest.approx(a.noise_px, rel=0.15)
+
+
+def test_noise_free_parabolas_are_exact_with_repeated_and_shifted_poses():
+    r = np.repeat(R11_RAD + 0.01, 2)                   # no r == 0: a1 is still d phi/dr at 0
+    _, slope, curv, F = curved(21, r=r, noise_px=0.0)
+    fit = fit_lines(r, F, degree=2)
+    np.testing.assert_allclose(fit.slope, slope, rtol=1e-7)
+    np.testing.assert_allclose(fit.curvature, curv, rtol=1e-6)
+    np.testing.assert_allclose(fit.intercept, F[0] - slope * r[0] - curv * r[0] ** 2,
+                               rtol=1e-9)
+    assert fit.accepted.all()
+
+
+def test_many_distinct_poses_use_a_deterministic_triple_subsample():
+    r = np.linspace(-0.0436, 0.0436, 40)               # 9880 triples > max_triples
+    _, slope, _, F = curved(22, r=r)
+    F[28:] += 15.0                                     # 30 % at one end
+    a, b = fit_lines(r, F, degree=2), fit_lines(r, F, degree=2)
+    np.testing.assert_array_equal(a.slope, b.slope)
+    assert rel_err(a, slope).max() < 0.003 and a.accepted.all()
+
+
+def test_parabola_with_too_few_valid_poses_is_not_accepted():
+    _, _, _, F = curved(23, m=3)
+    F[2:, 0] = np.nan                                  # 2 poses left: no parabola
+    F[:, 1] = np.nan
+    fit = fit_lines(R11_RAD, F, degree=2)
+    assert np.isnan(fit.slope[:2]).all() and np.isnan(fit.curvature[:2]).all()
+    np.testing.assert_array_equal(fit.accepted, [False, False, True])
+
+
+def _curved_planted(seed):
+    rng, _, _, F = curved(seed, m=4, r=R21 / 230.0)    # 21 poses over +-2.5 deg
+    return R21 / 230.0, corrupt(rng, F, rng.choice(21, 5, replace=False))
+
+
+@settings(max_examples=10, deadline=None)
+@given(CASE, st.floats(-0.5, 0.5), st.floats(-2000.0, 2000.0))
+def test_parabola_shifting_r_and_f_moves_the_model_consistently(seed, d, e):
+    r, F = _curved_planted(seed)
+    a, b = fit_lines(r, F, degree=2), fit_lines(r + d, F + e, degree=2)
+    # phi_b(r') = phi_a(r' - d) + e: same curvature, slope at r' = 0 is phi_a'(-d)
+    np.testing.assert_allclose(b.curvature, a.curvature, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(b.slope, a.slope - 2 * a.curvature * d, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(b.intercept, a.intercept - a.slope * d + a.curvature * d * d + e,
+                               rtol=1e-9, atol=1e-5)
+    np.testing.assert_allclose(b.weights, a.weights, atol=1e-6)
+
+
+@settings(max_examples=10, deadline=None)
+@given(CASE, st.floats(0.01, 100.0), st.floats(0.01, 100.0), st.randoms(use_true_random=False))
+def test_parabola_scaling_and_permuting(seed, sr, sf, rnd):
+    r, F = _curved_planted(seed)
+    order = list(range(21))
+    rnd.shuffle(order)
+    a = fit_lines(r, F, SIGMA, degree=2)
+    b = fit_lines(r[order] * sr, F[order] * sf, SIGMA * sf**2, degree=2)
+    np.testing.assert_allclose(b.slope, a.slope * sf / sr, rtol=1e-6)
+    np.testing.assert_allclose(b.curvature, a.curvature * sf / sr**2, rtol=1e-5)
+    np.testing.assert_allclose(b.weights, a.weights[order], atol=1e-6)
+
+
+@pytest.mark.parametrize(("r", "kw", "message"), [
+    (R21, {"degree": 3}, "degree must be 1"),
+    (R21, {"degree": True}, "degree must be 1"),
+    (np.repeat([0.0, 1.0], 5), {"degree": 2}, "three distinct"),
+    (R21, {"degree": 2, "max_triples": 0}, "max_triples"),
+])
+def test_bad_degree_input_raises_value_error(r, kw, message):
+    with pytest.raises(ValueError, match=message):
+        fit_lines(r, np.zeros((r.size, 2)), **kw)
