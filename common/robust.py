@@ -627,8 +627,8 @@ def _fit_noise_px(st: _Stack, p: _Poly, Z: np.ndarray, mask: np.ndarray, o: _Opt
 
     Line: the global factor of :func:`_pooled_noise_px` (kept as it always was). Parabola:
     each residual is standardised by ``sqrt(1 - h_i)``, h the leverage in the LS fit to the
-    masked samples (:func:`_leverage`), because an
-    11-pose parabola's ends have leverage ~0.5 and the global factor leaves sigma_n ~16 % low.
+    masked samples (:func:`_leverage`), because an 11-pose parabola's ends have leverage
+    ~0.5 and the global factor leaves sigma_n ~16 % low.
     """
     G = _residuals(st, p)
     if o.degree == 1:

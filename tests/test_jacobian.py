@@ -15,6 +15,7 @@ from common.jacobian import (
     save_model,
 )
 from common.pose import DOFS
+from common.robust import GM_C_DEFAULT, fit_line_groups
 
 NOISE_PX = 0.05
 R_MM = np.arange(-10.0, 11.0)                        # the paper: 20 mm in 1 mm steps
@@ -28,15 +29,27 @@ def true_jacobian(seed: int = 0):
     return J * rng.choice([-1.0, 1.0], (8, 6)), rng.uniform(100.0, 600.0, 8)
 
 
-def sweeps(J, f_d, seed=1, noise_px=NOISE_PX, shift=0.0):
-    """samples[dof] = (r, F) along each DOF, with Gaussian noise; r shifted by ``shift`` steps."""
+def sweeps(J, f_d, seed=1, noise_px=NOISE_PX, shift=0.0, curvature=None):
+    """samples[dof] = (r, F) along each DOF, with Gaussian noise; r shifted by ``shift`` steps;
+    ``curvature`` (8, 6) adds ``a3 r^2`` (px/mm^2, px/rad^2)."""
     rng = np.random.default_rng(seed)
+    curvature = np.zeros((8, 6)) if curvature is None else curvature
     out = {}
     for j, dof in enumerate(DOFS):
         r = R_MM if j < 3 else R_RAD
         r = r + shift * (r[1] - r[0])
-        out[dof] = (r, f_d + np.outer(r, J[:, j]) + rng.normal(0, noise_px, (r.size, 8)))
+        out[dof] = (r, f_d + np.outer(r, J[:, j]) + np.outer(r * r, curvature[:, j])
+                    + rng.normal(0, noise_px, (r.size, 8)))
     return out
+
+
+def bends(seed: int = 3):
+    """Curvature like the cell's: 1..3 px at the ends of the rotation sweeps, 0.3..0.5 px
+    at the ends of the translation sweeps (``a3 r_max^2``)."""
+    rng = np.random.default_rng(seed)
+    ends = np.hstack([rng.uniform(0.3, 0.5, (8, 3)), rng.uniform(1.0, 3.0, (8, 3))])
+    r_max = np.array([R_MM[-1]] * 3 + [R_RAD[-1]] * 3)
+    return ends * rng.choice([-1.0, 1.0], (8, 6)) / r_max**2
 
 
 def build(samples, **kw):
@@ -66,6 +79,29 @@ def test_training_outliers_are_shrugged_off():
     model = build(samples)
     np.testing.assert_allclose(model.J, J, rtol=0.005)
     assert model.n_rejected[0, 0] >= 8 and model.n_rejected[5, 0] >= 2
+
+
+def test_curved_sweeps_are_fitted_by_default_and_refuse_the_paper_line():
+    J, f_d = true_jacobian()
+    samples = sweeps(J, f_d, curvature=bends())
+    model = build(samples)
+    assert model.degree == 2 and model.accepted.all()
+    np.testing.assert_allclose(model.J, J, rtol=0.003)
+    np.testing.assert_allclose(model.curvature[:, 3:], bends()[:, 3:], rtol=0.1)
+    assert model.feature_noise_px == pytest.approx(NOISE_PX, rel=0.2)
+    assert "a3 r^2" in model.report()
+    with pytest.raises(ModelRejected, match=r"DOF [abc]: features .* failed the support"):
+        build(samples, degree=1)                     # what the integrated cell saw
+
+
+def test_degree_1_is_the_paper_line_with_zero_curvature():
+    J, f_d = true_jacobian()
+    model = build(sweeps(J, f_d), degree=1)
+    assert model.degree == 1 and np.all(model.curvature == 0)
+    np.testing.assert_allclose(model.J, J, rtol=0.005)
+    assert "paper eq. 10" in model.report()
+    with pytest.raises(ValueError, match="degree"):
+        build(sweeps(J, f_d), degree=3)
 
 
 def test_solve_is_the_svd_pseudo_inverse():
@@ -156,15 +192,27 @@ def test_save_load_round_trip_keeps_every_field(tmp_path):
     path = tmp_path / "sunroof.json"
     save_model(model, path)
     back = load_model(path)
-    for name in ("J", "intercept", "f_d", "sigma", "support", "support_threshold", "accepted",
-                 "n_valid", "n_rejected", "singular_values", "pinv",
+    for name in ("J", "intercept", "curvature", "f_d", "sigma", "support", "support_threshold",
+                 "accepted", "n_valid", "n_rejected", "singular_values", "pinv",
                  "predicted_precision_mm_rad"):
         np.testing.assert_array_equal(getattr(back, name), getattr(model, name), err_msg=name)
     for name in ("sigma_source", "task", "created", "recording", "method", "feature_noise_px",
-                 "condition_number"):
+                 "condition_number", "degree"):
         assert getattr(back, name) == getattr(model, name), name
     assert back.training == model.training
     np.testing.assert_array_equal(back.weights["a"], model.weights["a"])
+    assert back.degree == 2 and np.any(back.curvature != 0)
+
+
+def test_a_file_from_before_the_curvature_term_loads_as_degree_1(tmp_path):
+    J, f_d = true_jacobian()
+    d = build(sweeps(J, f_d), degree=1).to_dict()
+    old = {k: v for k, v in d.items() if k not in ("degree", "curvature")}
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps(old))
+    back = load_model(path)
+    assert back.degree == 1 and np.all(back.curvature == 0)
+    np.testing.assert_array_equal(back.J, np.array(d["J"]))
 
 
 def test_file_has_the_protocol_fields_and_is_readable(tmp_path):
@@ -177,9 +225,11 @@ def test_file_has_the_protocol_fields_and_is_readable(tmp_path):
     assert d["units"] == {"features": "px", "x": "mm", "y": "mm", "z": "mm", "a": "rad",
                           "b": "rad", "c": "rad"}
     for key in ("task", "created", "J", "intercept", "f_d", "sigma", "sigma_source", "support",
-                "accepted", "singular_values", "condition_number", "training", "recording"):
+                "accepted", "singular_values", "condition_number", "training", "recording",
+                "degree", "curvature"):
         assert key in d, key
     assert np.shape(d["J"]) == (8, 6) and np.shape(d["accepted"]) == (8, 6)
+    assert d["degree"] == 2 and np.shape(d["curvature"]) == (8, 6)
     assert '  "J": [\n    [' in text                    # indented, one matrix row per line
     assert len(text.splitlines()) < 400                # ~1500 numbers, rows collapsed
 
@@ -204,6 +254,8 @@ def _damage(d):
         "not numeric": {**d, "f_d": ["a"] * 8},
         "accepted not bool": {**d, "accepted": [[1] * 6] * 8},
         "tampered J": {**d, "J": [[v * 1.1 for v in row] for row in d["J"]]},
+        "bad degree": {**d, "degree": 3},
+        "bad curvature": {**d, "curvature": d["J"][:2]},
         "not an object": [1, 2, 3],
     }
 
@@ -226,3 +278,50 @@ def test_missing_or_non_json_files_raise_user_errors(tmp_path, content):
         path.write_text(content)
     with pytest.raises(UserError, match=r"m\.json"):
         load_model(path)
+
+
+# ----------------------------------------------------------------------------- rendered cell
+
+@pytest.fixture(scope="module")
+def rendered_rotation_sweeps():
+    """The simulated cell's a and b training sweeps (the paper's 11 poses over +-2.5 deg, one
+    frame per pose), rendered and tracked as the camera workers do; NaN where a corner was
+    not found. Also the cell's true Jacobian at the nominal pose."""
+    from common.pose import add_correction, mm_rad_to_mm_deg
+    from common.sim.cell import SimCell
+    from common.vision.tracker import CornerTracker
+
+    cell, rng = SimCell.default(), np.random.default_rng(7)
+    groups = []
+    for j in (3, 4):                                 # DOF a, b
+        F = np.full((R_RAD.size, 8), np.nan)
+        for cam in range(1, 5):
+            tracker = CornerTracker()
+            for i, r in enumerate(R_RAD):
+                step = np.zeros(6)
+                step[j] = r
+                pose = add_correction(cell.nominal_tool_pose_mm_deg, mm_rad_to_mm_deg(step))
+                res = tracker.update(cell.render(cam, pose, rng=rng, roi=None).image)
+                if res.valid:
+                    F[i, 2 * cam - 2:2 * cam] = res.corner_px
+        groups.append((R_RAD, F))
+    return groups, cell.true_jacobian()[:, 3:5]
+
+
+def test_rendered_rotation_sweeps_give_the_true_jacobian(rendered_rotation_sweeps):
+    """Tolerance 2 %: fitting the sim's noise-free features over these sweeps with a parabola
+    leaves up to 0.6 % slope error (the cubic term, on DOF b), the extractor adds ~0.07 px RMS
+    with lens distortion (~0.1 % of a 1000 px/rad slope); 2 % is 3x that and well inside what
+    the servo tolerates, while the failure it guards against is a refused model."""
+    groups, J_true = rendered_rotation_sweeps
+    assert all(np.isfinite(F).all() for _, F in groups), "a corner was lost"
+    fits = fit_line_groups(groups, degree=2)
+    J = np.column_stack([f.slope for f in fits])
+    assert all(f.accepted.all() for f in fits)
+    np.testing.assert_allclose(J, J_true, rtol=0.02)
+    assert fits[0].noise_px < 0.1                    # curvature did not pass as noise
+    # The paper's line with sigma from the extractor's noise (what pooling with the straight
+    # translation sweeps gives it) refuses some of the same coefficients.
+    line = fit_line_groups(groups, (GM_C_DEFAULT * 0.04) ** 2, degree=1)
+    assert not all(f.accepted.all() for f in line)
+    assert fit_line_groups(groups, degree=1)[0].noise_px > 3 * fits[0].noise_px
