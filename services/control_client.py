@@ -50,8 +50,12 @@ def _print_reply(name: str, reply: Reply | None, as_json: bool) -> int:
     return 0 if reply.ok else 1
 
 
-def follow_training(bus: Bus, timeout_s: float, echo=print) -> TrainResult | None:
-    """Print ``train/progress`` until ``train/result`` arrives; the result, or None."""
+def follow_training(bus: Bus, timeout_s: float, echo=print,
+                    abort=lambda: "") -> TrainResult | None:
+    """Print ``train/progress`` until ``train/result`` arrives; the result, or None.
+
+    ``abort()`` is asked twice a second; a non-empty answer (why) raises UserError with it.
+    """
     events: queue.SimpleQueue = queue.SimpleQueue()
     bus.subscribe(TrainProgress.KEY, TrainProgress, lambda m, _k: events.put(m))
     bus.subscribe(TrainResult.KEY, TrainResult, lambda m, _k: events.put(m))
@@ -60,6 +64,9 @@ def follow_training(bus: Bus, timeout_s: float, echo=print) -> TrainResult | Non
         try:
             msg = events.get(timeout=0.5)
         except queue.Empty:
+            why = abort()
+            if why:
+                raise UserError(f"training aborted: {why}") from None
             continue
         if isinstance(msg, TrainResult):
             return msg

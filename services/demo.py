@@ -117,6 +117,18 @@ class Watch:
         self.modes[m.ipoc] = m.mode
         self.last_status = m
 
+    def robot_stopped(self) -> str:
+        """The robot's stop reason with a hint, or "" while it runs."""
+        state = self.last_state
+        if state is None or state.status == "running":
+            return ""
+        hint = ""
+        if "late" in state.stop_reason:
+            load = os.getloadavg()[0]
+            hint = (f" (load average {load:.1f} on {os.cpu_count()} cores: this machine did "
+                    f"not keep the 12 ms cycle; try `ibvs demo --lockstep`)")
+        return f"the robot stopped: {state.stop_reason}{hint}"
+
     def _on_state(self, m: RobotState, _k: str) -> None:
         with self._cv:
             self.last_state = m
@@ -131,10 +143,17 @@ class Watch:
         """Wait until ``n`` more robot cycles went by; the IPOC reached."""
         target = self.ipoc + n
         with self._cv:
-            if not self._cv.wait_for(lambda: self.ipoc >= target, timeout=timeout_s):
+            if not self._cv.wait_for(lambda: self.ipoc >= target or self.robot_stopped(),
+                                     timeout=timeout_s):
                 raise UserError(f"the robot did not reach cycle {target} within "
                                 f"{timeout_s:.0f} s (at {self.ipoc}); see the service logs")
+        if self.robot_stopped():
+            raise UserError(self.robot_stopped())
         return self.ipoc
+
+
+def _raise_interrupt(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def _start_cell(host: Path, log_dir: Path) -> subprocess.Popen:
@@ -155,7 +174,7 @@ def _stop_cell(launcher: subprocess.Popen) -> int:
     return launcher.returncode
 
 
-def _train(bus: Bus) -> TrainResult:
+def _train(bus: Bus, watch: Watch) -> TrainResult:
     for target, command, kw in (("sim", "nominal-car", {}), ("servo", "train", {})):
         reply = ask(bus, target, command, 10.0, **kw)
         if reply is None or not reply.ok:
@@ -170,7 +189,7 @@ def _train(bus: Bus) -> TrainResult:
             last[0] = pct
             print(line, flush=True)
 
-    result = follow_training(bus, 900.0, echo=echo)
+    result = follow_training(bus, 900.0, echo=echo, abort=watch.robot_stopped)
     if result is None:
         raise UserError("training did not finish within 15 minutes; see the service logs")
     return result
@@ -236,6 +255,7 @@ def run(args: argparse.Namespace) -> int:
     host = work / "demo-host.toml"
     host.write_text(host_file_text(port, cell, config, args, record, model))
     print(f"starting the cell on tcp/127.0.0.1:{port} (logs in {work / 'logs'}) ...", flush=True)
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # so the cell is stopped on the way out
     launcher = _start_cell(host, work / "logs")
     watch = Watch()
     try:
@@ -245,7 +265,7 @@ def run(args: argparse.Namespace) -> int:
                 missing = sorted(set(SERVICES) - bus.alive())
                 raise UserError(f"services did not come up within 90 s: {missing}; "
                                 f"see {work / 'logs'}")
-            result = _train(bus)
+            result = _train(bus, watch)
             print(f"training: {'model accepted' if result.ok else 'MODEL REJECTED'}: "
                   f"{result.message}", flush=True)
             if not result.ok:

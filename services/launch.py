@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import os
 import signal
 import subprocess
@@ -122,7 +123,7 @@ class Launcher:
         env = dict(os.environ, PYTHONUNBUFFERED="1", IBVS_SERVICE_NAME=child.service.name)
         child.process = subprocess.Popen(child.argv, stdout=child.log, stderr=subprocess.STDOUT,
                                          stdin=subprocess.DEVNULL, start_new_session=True,
-                                         env=env)
+                                         env=env, preexec_fn=_die_with_launcher)
         child.started_at = time.monotonic()
         child.restart_at = None
         self.echo(f"[launch] {child.service.name}: started, pid {child.process.pid}")
@@ -185,6 +186,16 @@ class Launcher:
         self.echo(f"[launch] {child.service.name}: stopped ({proc.returncode})")
         child.process = None
         return proc.returncode
+
+
+def _die_with_launcher() -> None:
+    """In the child before exec: get SIGTERM when the launcher dies, even by SIGKILL (Linux
+    ``PR_SET_PDEATHSIG``), so a killed launcher never leaves services running."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except OSError:  # not Linux/glibc: the launcher's own stop() still ends the services
+        pass
 
 
 def _signal_group(pid: int, sig: int) -> None:

@@ -79,19 +79,29 @@ def _launcher_with_scripts(tmp_path: Path, scripts: dict[str, str]) -> Launcher:
 
 def test_crashing_service_is_restarted_and_a_clean_stop_leaves_no_process(tmp_path):
     marker = tmp_path / "ran"
+    steady_ready = tmp_path / "steady-ready"
     scripts = {
-        "crasher": f"open({str(marker)!r}, 'a').write('x'); raise SystemExit(3)",
+        # crashes on its first three starts, then runs until SIGTERM like a healthy service
+        "crasher": "import signal, sys, time\n"
+                   f"m = open({str(marker)!r}, 'a+'); m.write('x'); m.flush(); m.seek(0)\n"
+                   "if len(m.read()) <= 3: raise SystemExit(3)\n"
+                   "signal.signal(signal.SIGTERM, lambda *a: sys.exit(0))\n"
+                   "m.write('R'); m.flush()\n"
+                   "while True: time.sleep(0.05)",
         "steady": "import signal, sys, time\n"
                   "signal.signal(signal.SIGTERM, lambda *a: sys.exit(0))\n"
+                  f"open({str(steady_ready)!r}, 'w').write('R')\n"
                   "while True: time.sleep(0.05)",
     }
     launcher = _launcher_with_scripts(tmp_path, scripts)
     launcher.start()
     try:
-        assert _wait_for(lambda: marker.exists() and len(marker.read_text()) >= 3,
-                         poll=launcher.poll), "crashing service was not restarted"
         crasher = next(c for c in launcher.children if c.service.name == "crasher")
-        assert crasher.restarts >= 2 and set(crasher.exits) == {3}
+        assert _wait_for(lambda: marker.exists() and marker.read_text().endswith("R"),
+                         poll=launcher.poll), "crashing service was not restarted"
+        assert crasher.restarts == 3
+        assert crasher.exits == [3, 3, 3]
+        assert _wait_for(steady_ready.exists)
         steady_pid = launcher.pids()["steady"]
     finally:
         code = launcher.stop()
