@@ -1,0 +1,61 @@
+"""The whole cell as real processes over Zenoh, in lockstep (simulated time): train with the
+lamp and sparks on, servo from the paper's initial error, and check the recording."""
+
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from common.closed_loop import STAY_CYCLES, TOLERANCE_MM_RAD, cycles_to_converge
+from common.config import PAPER_INITIAL_ERROR_MM_RAD
+from services.cellrun import CellRun, CellSpec
+from services.recorder import read_recording
+
+pytestmark = pytest.mark.integration
+FAST = Path(__file__).parent / "data" / "cell-fast.toml"
+
+
+@pytest.fixture(scope="module")
+def trained_cell(tmp_path_factory):
+    work = tmp_path_factory.mktemp("cell")
+    spec = CellSpec(lockstep=True, seed=3, config=FAST, record=work / "run.mcap",
+                    model=work / "model.json")
+    with CellRun(spec, work) as cell:
+        result = cell.train()
+        yield cell, result
+    # leaving the block stopped the launcher: the recording is finished
+
+
+def test_training_over_zenoh_gives_an_accepted_model_file(trained_cell):
+    cell, result = trained_cell
+    assert result.ok, result.message
+    assert Path(result.model_path).is_file()
+    assert result.samples > 0 and '"format": "ibvs-jacobian/1"' in result.model_json
+
+
+def test_servo_converges_from_the_papers_initial_error(trained_cell):
+    cell, result = trained_cell
+    start = cell.servo(list(PAPER_INITIAL_ERROR_MM_RAD), cycles=120)
+    errors = np.array([cell.watch.truth[i] for i in sorted(cell.watch.truth) if i > start])
+    k = cycles_to_converge(errors[:120], TOLERANCE_MM_RAD, STAY_CYCLES)
+    assert k is not None and k <= 20, f"did not converge within 20 cycles (k={k})"
+    steady = errors[k:120]
+    rms = np.sqrt(np.mean(steady ** 2, axis=0))
+    assert np.all(rms[:3] <= 0.05) and np.all(rms[3:] <= 0.0001), rms
+    state = cell.watch.last_state
+    assert state.status == "running" and state.delay == 0
+
+
+def test_recording_holds_every_message_without_gaps(trained_cell, tmp_path):
+    cell, _ = trained_cell
+    cell.stop()
+    records = read_recording(cell.spec.record)
+    by_topic: dict[str, list[int]] = {}
+    for topic, _log, _pub, _seq, data in records:
+        by_topic.setdefault(topic.split("/", 2)[2], []).append(msgpack.unpackb(data)["seq"])
+    for key in ("robot/state", "robot/correction", "servo/status", "camera/1/corner",
+                "camera/4/corner", "train/sample", "sim/truth"):
+        seqs = by_topic[key]
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"gap on {key}"
+        assert seqs[0] == 0, f"{key}: the first messages were lost"
