@@ -409,7 +409,7 @@ def _gm_cost(g: np.ndarray, ok: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     np.square(g, out=g)
     g += sigma
     np.reciprocal(g, out=g)
-    return -np.einsum("pum,um->pm", g, ok.astype(float))
+    return -np.einsum("pum,um->pm", g, ok.astype(g.dtype))
 
 
 def _median_cost(g: np.ndarray, ok: np.ndarray, sigma: np.ndarray) -> np.ndarray:
@@ -446,16 +446,20 @@ def _best_subset_model(st: _Stack, o: _Options, cap: int, cost, sigma: np.ndarra
     (a pair for the line, a triple for the parabola) of least ``cost``.
 
     For the parabola, columns are handled in blocks of equal U (a rotation sweep's columns do
-    not pay for a translation sweep's triples); candidates go in chunks of ~2^15 residuals
-    (cache-sized).
+    not pay for a translation sweep's triples) and the (P, U, m) residuals of its ~6x more
+    candidates are ranked in float32 (their ~1e-5 px rounding is far below sqrt(sigma));
+    candidates go in chunks of ~2^15 residuals (cache-sized).
     """
     out = _Poly(*(np.zeros(st.AR.shape[1]) for _ in range(3)))
     build = _pair_lines if o.degree == 1 else _triple_parabolas
+    dtype = np.float64 if o.degree == 1 else np.float32
     for cols, A in _anchor_blocks(st, by_poses=o.degree == 2):
         cand, ok = build(A, _subsets(A.AR.shape[0], o.n_params, cap))
-        A0, step = _Anchors(*map(np.nan_to_num, A)), max(1, 2**15 // A.AR.size)
-        costs = [cost(_candidate_residuals(A0, _Poly(*(a[p:p + step] for a in cand)), o.degree),
-                      A.ok, sigma[cols]) for p in range(0, ok.shape[0], step)]
+        A0 = _Anchors(*(np.nan_to_num(a).astype(dtype) for a in A))
+        low = _Poly(*(a.astype(dtype) for a in cand))
+        step, s = max(1, 2**15 // A.AR.size), sigma[cols].astype(dtype)
+        costs = [cost(_candidate_residuals(A0, _Poly(*(a[p:p + step] for a in low)), o.degree),
+                      A.ok, s) for p in range(0, ok.shape[0], step)]
         best = _choose(cand, np.concatenate(costs), ok)
         for whole, part in zip(out, best, strict=True):
             whole[cols] = part
@@ -547,6 +551,8 @@ def _aitken(Rc: np.ndarray, Fc: np.ndarray, valid: np.ndarray, sigma: np.ndarray
     step's, so the cost still decreases at every iteration as in plain IRLS.
     """
     gain = np.where((ratio > 0.5) & (ratio < 0.995), ratio / (1.0 - ratio), 0.0)
+    if not gain.any():
+        return new
     jump = _Poly(*(n + gain * (n - c) for n, c in zip(new, cur, strict=True)))
     cost = lambda p: np.sum(np.where(valid, gm_rho(_model_residuals(Rc, Fc, p), sigma),  # noqa
                                      0.0), axis=0)

@@ -7,12 +7,19 @@ of poses, mid-sweep or at either end), mid-size 1-3 px slips, missing samples, a
 Jacobian's worth, the automatic sigma pooled over them); the peers fit one line at a time and,
 being slow, see a seeded subset. Timing: all 48 lines of a Jacobian at k = 21 and k = 105.
 
+Curved sweeps (the integrated cell's problem): a whole Jacobian's six sweeps in the cell's
+layout (x, y, z: 21 poses over +-10 mm; a, b, c: 11 poses over +-2.5 deg; 1 or 3 frames per
+pose), slopes like the simulated cell's, features bent by ``a3 r^2`` (0.3-0.5 px at the ends of
+a translation sweep, 1-3 px at the ends of a rotation sweep), fitted with the paper's line
+(``degree=1``) and with the curvature term (``degree=2``), automatic sigma pooled over the 48.
+
 Run from the repository root: ``python tests/benchmarks/bench_estimator.py [--quick]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 import warnings
@@ -23,6 +30,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))   # run as a script from anywhere
 
+from common.jacobian import ModelRejected, build_model
+from common.pose import DOFS
 from common.robust import fit_line_groups, fit_lines
 from tests.benchmarks.report import markdown_table, write_section
 
@@ -83,9 +92,9 @@ def make_lines(scenario: str, seed: int, m: int = LINES_PER_CALL):
 
 # ----------------------------------------------------------------------------- methods
 
-def _ours(method: str) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+def _ours(method: str, degree: int = 1) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
     def fit(F):
-        res = fit_lines(R, F, method=method)
+        res = fit_lines(R, F, method=method, degree=degree)
         return res.slope, res.accepted
     return fit
 
@@ -143,6 +152,8 @@ def _cell(res) -> str:
 
 def accuracy(calls_ours: int, calls_peers: int):
     methods = {"GM-IRLS, best-GM-pair start (ours, `gm`)": (_ours("gm"), calls_ours),
+               "GM-IRLS parabola, best-GM-triple start (`gm`, degree=2)": (_ours("gm", 2),
+                                                                          calls_ours),
                "least squares (`ls`)": (_ours("ls"), calls_ours),
                "GM-IRLS from LS start, the paper (`gm-paper`)": (_ours("gm-paper"), calls_ours)}
     methods.update({name: (f, calls_peers) for name, f in _peers().items()})
@@ -188,6 +199,113 @@ def timing(repeats: int) -> list[list[object]]:
     return rows
 
 
+# ----------------------------------------------------------------------------- curved sweeps
+
+R_RAD = np.radians(np.arange(-2.5, 2.51, 0.5))
+CURVED = ("clean", "scattered 30 %", "lamp at one end 27 %")
+
+
+def curved_sweeps(scenario: str, seed: int, frames: int, rot_poses: np.ndarray = R_RAD):
+    """One Jacobian's six curved sweeps: ([(r, F (k, 8))] * 6, true slopes (8, 6)).
+
+    Slopes 1..5 px/mm and 300..2500 px/rad (the simulated cell's range), bends ``a3 r_max^2``
+    of 0.3..0.5 px (translations) and 1..3 px (rotations), 0.05 px noise per frame. Outliers
+    per line: 30 % of the samples moved +-(5..50) px, or a lamp over the last 27 % of the
+    poses (every frame) shifting them 5..50 px.
+    """
+    rng = np.random.default_rng(seed)
+    groups, slopes = [], np.empty((8, 6))
+    for j in range(6):
+        poses = R if j < 3 else rot_poses
+        lo, hi, bend = (1.0, 5.0, (0.3, 0.5)) if j < 3 else (300.0, 2500.0, (1.0, 3.0))
+        slopes[:, j] = rng.uniform(lo, hi, 8) * rng.choice([-1.0, 1.0], 8)
+        curv = rng.uniform(*bend, 8) * rng.choice([-1.0, 1.0], 8) / poses.max() ** 2
+        r = np.repeat(poses, frames)
+        F = (rng.uniform(100.0, 600.0, 8) + np.outer(r, slopes[:, j]) + np.outer(r * r, curv)
+             + rng.normal(0.0, NOISE_PX, (r.size, 8)))
+        if scenario.startswith("scattered"):
+            _scatter(rng, F, 0.3, 5.0, 50.0)
+        elif scenario.startswith("lamp"):
+            n = round(0.27 * poses.size) * frames
+            _lamp(rng, F, r.size - n, n)
+        groups.append((r, F))
+    return groups, slopes
+
+
+def run_curved(scenario: str, frames: int, degree: int, calls: int) -> dict[str, float]:
+    """Slope errors (rotations, translations), acceptance and the noise estimate over calls."""
+    rot, trans, acc, whole, noise = [], [], [], [], []
+    for seed in range(calls):
+        groups, slopes = curved_sweeps(scenario, 7000 + seed, frames)
+        fits = fit_line_groups(groups, degree=degree)
+        err = np.abs(np.column_stack([f.slope for f in fits]) / slopes - 1.0)
+        err = np.nan_to_num(err, nan=np.inf)
+        ok = np.column_stack([f.accepted for f in fits])
+        rot.append(err[:, 3:].ravel())
+        trans.append(err[:, :3].ravel())
+        acc.append(ok.ravel())
+        whole.append(ok.all())
+        noise.append(fits[0].noise_px / NOISE_PX)
+    rot, trans, acc = map(np.concatenate, (rot, trans, acc))
+    good = np.concatenate([trans, rot]) <= 0.05
+    return {"rot_med": np.median(rot), "rot_max": rot.max(), "trans_med": np.median(trans),
+            "trans_max": trans.max(), "accepted": acc.mean(), "whole": np.mean(whole),
+            "noise": np.median(noise), "bad_accepted": int(np.sum(acc & ~good))}
+
+
+def curved_table(calls: int) -> tuple[str, dict]:
+    rows, res = [], {}
+    for scenario in CURVED:
+        for frames in (1, 3):
+            for degree in (1, 2):
+                r = res[scenario, frames, degree] = run_curved(scenario, frames, degree, calls)
+                rows.append([scenario, frames, degree,
+                             f"{100 * r['rot_med']:.3f} / {100 * r['rot_max']:.3g}",
+                             f"{100 * r['trans_med']:.3f} / {100 * r['trans_max']:.3g}",
+                             f"{100 * r['accepted']:.1f}", f"{100 * r['whole']:.0f}",
+                             r["bad_accepted"], f"{r['noise']:.2f}"])
+        print(f"  curved {scenario}: done", flush=True)
+    table = markdown_table(["scenario", "frames per pose", "degree",
+                            "rotations: median / worst slope error %",
+                            "translations: median / worst slope error %",
+                            "% coefficients accepted", "% Jacobians with all 48 accepted",
+                            "accepted fits worse than 5 %", "estimated sigma_n / true"], rows)
+    return table, res
+
+
+def _cpu_ms(f: Callable[[], object], repeats: int) -> float:
+    """Median process CPU time of f, ms: what the wall time would be on an idle machine."""
+    f()
+    times = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        f()
+        times.append(time.process_time() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def curved_timing(repeats: int) -> list[list[object]]:
+    """Median wall (and CPU) time of 48 fits (``fit_line_groups``) and of ``build_model``."""
+    rows = []
+    r21 = np.radians(np.linspace(-2.5, 2.5, 21))
+    for layout, rot_poses in (("cell: 21 / 11 poses", R_RAD), ("all DOFs 21 poses", r21)):
+        for frames in (1, 3):
+            groups, _ = curved_sweeps("scattered 30 %", 9000, frames, rot_poses)
+            k = "/".join(str(g[0].size) for g in (groups[0], groups[3]))
+            for degree in (1, 2):
+                ms = _time_ms(lambda g=groups, d=degree: fit_line_groups(g, degree=d), repeats)
+                samples = {dof: g for dof, g in zip(DOFS, groups, strict=True)}
+                build = _time_ms(lambda s=samples, d=degree: _build(s, d), repeats)
+                cpu = _cpu_ms(lambda s=samples, d=degree: _build(s, d), repeats)
+                rows.append([layout, k, degree, f"{ms:.2f}", f"{build:.2f}", f"{cpu:.2f}"])
+    return rows
+
+
+def _build(samples, degree: int) -> None:
+    with contextlib.suppress(ModelRejected):   # a refused model (degree 1, curved) costs the same
+        build_model(samples, task="bench", degree=degree)
+
+
 # ----------------------------------------------------------------------------- report
 
 def targets(res_gm, garbage, t_ms_21: float) -> list[list[object]]:
@@ -205,6 +323,27 @@ def targets(res_gm, garbage, t_ms_21: float) -> list[list[object]]:
         ["lines with 70 % garbage rejected", "100 %", f"{100 * np.mean(~garbage):.1f} %",
          bool(np.all(~garbage))],
         ["all 48 lines of a Jacobian, k = 21", "<= 5 ms", f"{t_ms_21:.2f} ms", t_ms_21 <= 5.0],
+    ]
+    return [[*row[:3], "met" if row[3] else "**missed**"] for row in rows]
+
+
+def curved_targets(res, ct_rows) -> list[list[object]]:
+    d2 = [v for (_, _, degree), v in res.items() if degree == 2]
+    worst = max(max(v["rot_max"], v["trans_max"]) for v in d2)
+    median = float(np.median([max(v["rot_med"], v["trans_med"]) for v in d2]))
+    accepted = min(v["accepted"] for v in d2)
+    bad = sum(v["bad_accepted"] for v in d2)
+    build_63 = max(float(row[4]) for row in ct_rows if row[1].startswith("63") and row[2] == 2)
+    cpu_63 = max(float(row[5]) for row in ct_rows if row[1].startswith("63") and row[2] == 2)
+    rows = [
+        ["median relative slope error (worst scenario's median)", "<= 0.3 %",
+         f"{100 * median:.3f} %", median <= 0.003],
+        ["worst relative slope error", "<= 3 %", f"{100 * worst:.3f} %", worst <= 0.03],
+        ["coefficients accepted (worst scenario)", ">= 99 %", f"{100 * accepted:.1f} %",
+         accepted >= 0.99],
+        ["accepted fits worse than 5 %", "0", bad, bad == 0],
+        ["build_model, k = 63 per DOF (3 frames per pose), worst layout", "<= 20 ms",
+         f"{build_63:.2f} ms wall, {cpu_63:.2f} ms CPU", build_63 <= 20.0],
     ]
     return [[*row[:3], "met" if row[3] else "**missed**"] for row in rows]
 
@@ -239,8 +378,11 @@ def main() -> None:
     all_junk = run_method(_ours("gm"), GARBAGE_ALL, calls_ours)["accepted"]
     all_junk_given = run_method(lambda F: (None, fit_lines(R, F, (3.79 * NOISE_PX) ** 2)
                                            .accepted), GARBAGE_ALL, calls_ours)["accepted"]
+    print("curved sweeps ...", flush=True)
+    c_table, c_res = curved_table(calls_ours * 3)
     print("timing ...", flush=True)
     t_rows = timing(repeats)
+    ct_rows = curved_timing(max(5, repeats // 2))
     gm = results["GM-IRLS, best-GM-pair start (ours, `gm`)"]
     paper = results["GM-IRLS from LS start, the paper (`gm-paper`)"]
     paper_acc = np.concatenate([paper[s]["accepted"] for s in SCENARIOS])
@@ -272,6 +414,21 @@ def main() -> None:
         "Time for all 48 lines of a Jacobian (6 DOFs x 8 features in one `fit_line_groups` "
         f"call; median of {repeats} runs; k = 105 is 5 frames per pose):",
         markdown_table(["method", "k", "ms for 48 lines"], t_rows),
+        "### Curved sweeps: the paper's line vs the curvature term",
+        "Targets for the curved sweeps (`degree=2`, all curved scenarios and frame counts "
+        "pooled):",
+        markdown_table(["target", "wanted", "measured", "verdict"],
+                       curved_targets(c_res, ct_rows)),
+        f"Each row: {calls_ours * 3} Jacobians (x {LINES_PER_CALL} coefficients), "
+        "one `fit_line_groups` call each, automatic sigma pooled over the 48. Slope error is "
+        "relative, at r = 0. 'estimated sigma_n / true' is the median of the pooled noise "
+        "estimate over the true 0.05 px: with the line the curvature passes as noise.",
+        c_table,
+        "Time (median wall ms, and process CPU ms, which the other engineers' load on the 2 "
+        "cores inflates less; k = samples per translation / rotation sweep; scattered 30 % "
+        "outliers; `build_model` includes the support test and the SVD):",
+        markdown_table(["layout", "k", "degree", "ms for 48 fits", "ms for build_model",
+                        "CPU ms for build_model"], ct_rows),
     ])
     path = write_section("estimator", "Robust Jacobian estimator (issue 2)", body,
                          "python tests/benchmarks/bench_estimator.py"
