@@ -7,8 +7,8 @@ actual pose relative to the car (PROTOCOL.md), for the recorder and for evaluati
 service that controls the robot subscribes to it.
 
 Commands on ``sim/command`` (``ibvs sim new-car ...`` or any Zenoh get):
-``new-car`` with ``initial_error`` [6] (mm, rad) or ``random`` true (a car within
-``max_offset_mm``/``max_offset_deg``), ``nominal-car`` (the training car),
+``new-car`` with ``initial_error`` [6] (mm, rad) of the nominal tool pose (or, with
+``from_robot`` true, of the robot's actual pose now), ``nominal-car`` (the training car),
 ``disturb`` with ``on`` true/false, and ``status``.
 """
 
@@ -63,15 +63,18 @@ class World:
         nominal = tuple(float(v) for v in cell.nominal_car_pose_mm_deg)
         self.scene = Scene(0, nominal, (0.0,) * 6, disturb, seed)
         self._lock = threading.Lock()
+        self.robot_pose_mm_deg: np.ndarray | None = None
 
-    def new_car(self, initial_error_mm_rad: np.ndarray | None) -> Scene:
-        """A new car body: with the given initial error of the nominal tool pose, else nominal.
-        """
+    def new_car(self, initial_error_mm_rad: np.ndarray | None,
+                from_pose_mm_deg: np.ndarray | None = None) -> Scene:
+        """A new car body: the nominal one, or one for which a tool at ``from_pose_mm_deg``
+        (default the nominal tool pose) has the given pose error (mm, rad)."""
         with self._lock:
             if initial_error_mm_rad is None:
                 car = self.cell.nominal_car_pose_mm_deg
             else:
-                car = self.cell.car_pose_for_initial_error(initial_error_mm_rad)
+                car = self.cell.car_pose_for_initial_error(initial_error_mm_rad,
+                                                           tool_pose_mm_deg=from_pose_mm_deg)
             err = self.cell.initial_error_for_car_pose(car)
             self.scene = replace(self.scene, scene=self.scene.scene + 1,
                                  car_pose_mm_deg=tuple(map(float, car)),
@@ -87,6 +90,7 @@ class World:
 
     def truth(self, state: RobotState) -> SimTruth:
         """The true pose error of the robot's actual pose for the current car."""
+        self.robot_pose_mm_deg = np.array(state.rist)
         err = self.cell.pose_error_mm_rad(state.rist, self.scene.car_pose_mm_deg)
         return SimTruth(ipoc=state.ipoc, pose_error=tuple(map(float, err)))
 
@@ -99,7 +103,8 @@ class World:
                 if arr.shape != (6,) or not np.isfinite(arr).all():
                     return Reply(ok=False, message="initial_error needs 6 finite numbers "
                                                    "[x, y, z] mm, [a, b, c] rad")
-                scene = self.new_car(arr)
+                here = self.robot_pose_mm_deg if cmd.args.get("from_robot") else None
+                scene = self.new_car(arr, here)
             else:
                 scene = self.new_car(None)
             return Reply(ok=True, message=f"scene {scene.scene}: new car", data=_data(scene))

@@ -239,11 +239,14 @@ class SimCell:
         return pose_difference_mm_rad(np.asarray(tool_pose_mm_deg, dtype=float),
                                       self.desired_tool_pose_mm_deg(car_pose))
 
-    def car_pose_for_initial_error(self, initial_error_mm_rad: Sequence[float]) -> np.ndarray:
+    def car_pose_for_initial_error(self, initial_error_mm_rad: Sequence[float],
+                                   tool_pose_mm_deg: Sequence[float] | None = None
+                                   ) -> np.ndarray:
         """The car pose (KUKA 6-vector of ``T_base_car``, mm/deg) for which a robot standing at
-        the nominal tool pose has pose error ``initial_error_mm_rad`` (e.g. the paper's
-        ``(10, 5, 10, 0.01, 0.01, 0.01)``). Inverse of :meth:`initial_error_for_car_pose`."""
-        desired = add_correction(self.nominal_tool_pose_mm_deg,
+        ``tool_pose_mm_deg`` (default the nominal tool pose) has pose error
+        ``initial_error_mm_rad`` (e.g. the paper's ``(10, 5, 10, 0.01, 0.01, 0.01)``).
+        Inverse of :meth:`initial_error_for_car_pose` at the nominal tool pose."""
+        desired = add_correction(self._tool(tool_pose_mm_deg),
                                  -mm_rad_to_mm_deg(np.asarray(initial_error_mm_rad, float)))
         return pose_from_matrix(matrix_from_pose(desired) @ invert(self._T_car_tool_nominal))
 
