@@ -250,9 +250,14 @@ class CellRun:
             raise UserError(f"training gave no result within {timeout_s:.0f} s")
         return result
 
-    def servo(self, initial_error_mm_rad: list[float], cycles: int) -> int:
-        """A new car off by the initial error, then servo ``cycles`` cycles; the start IPOC."""
-        self.ask("sim", "new-car", initial_error=list(map(float, initial_error_mm_rad)))
+    def servo(self, initial_error_mm_rad: list[float], cycles: int,
+              from_robot: bool = False) -> int:
+        """A new car off by the initial error (of the nominal tool pose, or with
+        ``from_robot`` of the robot's pose now), then servo ``cycles`` cycles; the start IPOC.
+        """
+        self.ask("servo", "hold")
+        self.ask("sim", "new-car", initial_error=list(map(float, initial_error_mm_rad)),
+                 from_robot=from_robot)
         self.watch.wait_cycles(25, 60.0)  # the camera workers pick up the new scene
         self.ask("servo", "servo")
         start = self.watch.ipoc

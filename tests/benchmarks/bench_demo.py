@@ -1,0 +1,130 @@
+"""Issue 5's targets on the real multiprocess cell: convergence from the paper's initial error
+and from random initial errors, for the estimators gm, gm-paper and ls side by side, and the
+wall time of `ibvs demo`.
+
+Run: python -m tests.benchmarks.bench_demo [--random N] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from common.closed_loop import STAY_CYCLES, TOLERANCE_MM_RAD, cycles_to_converge  # noqa: E402
+from common.config import PAPER_INITIAL_ERROR_MM_RAD  # noqa: E402
+from services.cellrun import CellRun, CellSpec  # noqa: E402
+from tests.benchmarks.report import markdown_table, write_section  # noqa: E402
+
+SERVO_CYCLES = 150
+VOLUME_MM_RAD = np.array([10.0, 10.0, 10.0, 0.0436, 0.0436, 0.0436])
+"""Half the paper's training ranges: +-10 mm, +-2.5 deg (the trained volume)."""
+
+
+def scenario_errors(n_random: int, seed: int = 7) -> list[np.ndarray]:
+    """The paper's initial error, then ``n_random`` uniform in the trained volume."""
+    rng = np.random.default_rng(seed)
+    return [np.array(PAPER_INITIAL_ERROR_MM_RAD)] + [
+        rng.uniform(-VOLUME_MM_RAD, VOLUME_MM_RAD) for _ in range(n_random)]
+
+
+def judge(cell: CellRun, start: int) -> dict:
+    """Convergence and steady-state error of the servo run that started at ``start``."""
+    ipocs = [i for i in sorted(cell.watch.truth) if i > start][:SERVO_CYCLES]
+    err = np.array([cell.watch.truth[i] for i in ipocs])
+    k = cycles_to_converge(err, TOLERANCE_MM_RAD, STAY_CYCLES)
+    steady = err[k:] if k is not None else err[-50:]
+    final = np.abs(err[-1]) / TOLERANCE_MM_RAD
+    diverged = bool(np.max(final) > np.max(np.abs(err[0]) / TOLERANCE_MM_RAD))
+    return {"k": k, "rms": np.sqrt(np.mean(steady ** 2, axis=0)), "diverged": diverged}
+
+
+def run_estimator(estimator: str, errors: list[np.ndarray], work: Path, config: Path) -> dict:
+    """Train once with ``estimator``, then servo every scenario in the same cell."""
+    spec = CellSpec(lockstep=True, seed=11, estimator=estimator, config=config,
+                    record=work / f"{estimator}.mcap", model=work / f"{estimator}.json")
+    t0 = time.monotonic()
+    with CellRun(spec, work / estimator) as cell:
+        result = cell.train()
+        t_train = time.monotonic() - t0
+        if not result.ok:
+            return {"estimator": estimator, "model": "rejected: " + result.message[:120],
+                    "runs": [], "t_train": t_train}
+        runs = []
+        for i, err in enumerate(errors):
+            start = cell.servo(list(err), SERVO_CYCLES, from_robot=i > 0)
+            runs.append(judge(cell, start))
+            if cell.watch.robot_stopped():
+                break
+    return {"estimator": estimator, "model": "accepted", "runs": runs, "t_train": t_train}
+
+
+def time_demo(lockstep: bool) -> tuple[float, int, str]:
+    """Wall time and exit status of `ibvs demo` (its last summary line)."""
+    cmd = [sys.executable, "-m", "services.cli", "demo"] + (["--lockstep"] if lockstep else [])
+    t0 = time.monotonic()
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900, check=False)
+    line = next((ln for ln in out.stdout.splitlines() if ln.startswith("cycles to converge")),
+                out.stdout.strip().splitlines()[-1] if out.stdout.strip() else out.stderr[-200:])
+    return time.monotonic() - t0, out.returncode, line.strip()
+
+
+def _rows(res: dict) -> list[list[object]]:
+    runs = res["runs"]
+    if not runs:
+        return [[res["estimator"], res["model"], "-", "-", "-", "-", "-"]]
+    paper, rand = runs[0], runs[1:]
+    ks = [r["k"] for r in rand if r["k"] is not None]
+    rms = np.max([r["rms"] for r in runs if r["k"] is not None] or [np.full(6, np.nan)], axis=0)
+    return [[res["estimator"], res["model"], paper["k"] if paper["k"] is not None else "no",
+             f"{len(ks)}/{len(rand)}", f"{np.median(ks):.0f} / {max(ks)}" if ks else "-",
+             sum(r["diverged"] for r in runs),
+             f"{rms[:3].max():.4f} mm, {rms[3:].max():.6f} rad"]]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--random", type=int, default=10, help="random initial errors")
+    parser.add_argument("--quick", action="store_true", help="short training, 3 random")
+    parser.add_argument("--no-demo", action="store_true", help="skip timing `ibvs demo`")
+    args = parser.parse_args()
+    config = ROOT / ("tests/data/cell-fast.toml" if args.quick else "deploy/cell.toml")
+    n_random = 3 if args.quick else args.random
+    work = Path(os.environ.get("TMPDIR", "/tmp")) / f"bench-demo-{os.getpid()}"
+    errors = scenario_errors(n_random)
+    results = [run_estimator(e, errors, work, config) for e in ("gm", "gm-paper", "ls")]
+    rows = [row for res in results for row in _rows(res)]
+    table = markdown_table(["estimator", "model", "cycles, paper's error",
+                            f"converged, {n_random} random", "cycles median / max", "diverged",
+                            "worst steady RMS"], rows)
+    body = [f"Real processes over Zenoh (lockstep), config `{config.relative_to(ROOT)}`, "
+            f"training with the lamp and sparks on, {SERVO_CYCLES} servo cycles per scenario; "
+            f"random errors uniform in +-10 mm, +-2.5 deg (seed 7), each from where the last "
+            f"scenario ended. Converged = within 0.1 mm / 0.0002 rad on every DOF for "
+            f"{STAY_CYCLES} cycles. Targets: <= 15 cycles, RMS <= 0.05 mm / 0.0001 rad.", "",
+            table, ""]
+    if not args.no_demo:
+        demo_rows = []
+        for lockstep in (True, False):
+            t, code, line = time_demo(lockstep)
+            demo_rows.append([f"ibvs demo{' --lockstep' if lockstep else ''}", f"{t:.0f} s",
+                              code, line])
+        body += ["`ibvs demo` wall time (target < 2 minutes):", "",
+                 markdown_table(["command", "wall time", "exit", "summary"], demo_rows)]
+    body.append(f"\nLoad average at the end: {os.getloadavg()[0]:.1f}.")
+    write_section("demo", "The cell end to end (issue 5)", "\n".join(body),
+                  command="python -m tests.benchmarks.bench_demo" + (" --quick" if args.quick
+                                                                      else ""))
+    print("\n".join(body))
+
+
+if __name__ == "__main__":
+    main()
