@@ -429,7 +429,7 @@ def _anchor_blocks(st: _Stack, by_poses: bool) -> list[tuple[np.ndarray, _Anchor
     n = np.isfinite(st.AR).sum(axis=0)
     if not by_poses:
         n = np.full_like(n, st.AR.shape[0])
-    return [(cols, _Anchors(st.AR[:u, cols], st.AF[:u, cols]))
+    return [(cols, _Anchors(*(np.ascontiguousarray(a[:u, cols]) for a in (st.AR, st.AF))))
             for u in np.unique(n) for cols in [np.flatnonzero(n == u)]]
 
 
