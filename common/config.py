@@ -34,6 +34,11 @@ from common.sim import DisturbanceConfig, SimCellConfig
 from common.training import TrainingPlan
 
 ESTIMATORS = ("gm", "gm-paper", "ls")
+DEFAULT_DISTURBANCES = {"lamp_rate": 0.004, "lamp_frames": (20, 80), "spark_rate": 0.03,
+                        "reflection_rate": 0.002, "occlusion_rate": 0.0}
+"""The cell's disturbance profile unless the config says otherwise: a lamp that comes on now
+and then and stays 20-80 frames, welding sparks in 3 % of frames, rare reflections (the
+paper's "lamp to distract the corner tracker"; per camera and frame)."""
 PAPER_INITIAL_ERROR_MM_RAD = (10.0, 5.0, 10.0, 0.01, 0.01, 0.01)
 """The paper's initial pose error (section 4, Fig. 4): mm for x, y, z and rad for a, b, c."""
 
@@ -140,7 +145,8 @@ class CellConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     sim: SimCellConfig = field(default_factory=SimCellConfig)
-    disturbances: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    disturbances: DisturbanceConfig = field(
+        default_factory=lambda: DisturbanceConfig.from_mapping(DEFAULT_DISTURBANCES))
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     raw: Mapping[str, Any] = field(default_factory=dict)
 
@@ -166,7 +172,8 @@ def cell_config_from_mapping(data: Mapping[str, Any]) -> CellConfig:
         estimator=_plain(EstimatorConfig, get("estimator"), "estimator"),
         camera=_plain(CameraConfig, get("camera"), "camera"),
         sim=sim,
-        disturbances=DisturbanceConfig.from_mapping(get("disturbances")),
+        disturbances=DisturbanceConfig.from_mapping({**DEFAULT_DISTURBANCES,
+                                                     **get("disturbances")}),
         scenario=_plain(ScenarioConfig, get("scenario"), "scenario"),
         raw=dict(data),
     )

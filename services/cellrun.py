@@ -33,7 +33,6 @@ from common.errors import UserError
 from common.messages import Command, Reply, RobotState, ServoStatus, SimTruth, TrainResult
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_CONFIG = REPO / "deploy" / "cell.toml"
 CAMERAS = ("camera-1", "camera-2", "camera-3", "camera-4")
 TARGETS = {"servo": "servo/command", "robot": "robot/command", "sim": "sim/command"}
 _STARTED = re.compile(r"\[launch\] (\S+): started, pid (\d+)")
@@ -53,7 +52,8 @@ class CellSpec:
     lockstep: bool = True
     seed: int = 1
     estimator: str = "gm"
-    config: Path = DEFAULT_CONFIG
+    config: Path | None = None
+    """The cell config (TOML); None: the built-in defaults (what deploy/cell.toml spells out)."""
     record: Path | None = None
     model: Path | None = None
     disturb: bool = True
@@ -84,8 +84,8 @@ class CellSpec:
 
 def host_file_text(spec: CellSpec, port: int, cell: str, work: Path) -> str:
     """A host file running ``spec.services`` on loopback, with a router on ``port``."""
-    lines = [f'[host]\nname = "{cell}"\ncell = "{cell}"\n'
-             f'config = {json.dumps(str(Path(spec.config).resolve()))}\n',
+    config = f"config = {json.dumps(str(Path(spec.config).resolve()))}\n" if spec.config else ""
+    lines = [f'[host]\nname = "{cell}"\ncell = "{cell}"\n{config}',
              f'[zenoh]\nrouter = "tcp/127.0.0.1:{port}"\n']
     for name in spec.services:
         lines.append(f'[[service]]\nname = "{name}"\nargs = {json.dumps(spec.argv(name, work))}'
@@ -193,8 +193,7 @@ class CellRun:
                "--log-dir", str(self.log_dir)]
         with open(self.launcher_out, "wb") as out:
             self.launcher = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
-                                             stdin=subprocess.DEVNULL, start_new_session=True,
-                                             cwd=REPO)
+                                             stdin=subprocess.DEVNULL, start_new_session=True)
         try:
             self.bus = Bus(self.cell, "client", BusConfig(connect=(self.endpoint,)),
                            alive=False)

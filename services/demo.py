@@ -28,7 +28,8 @@ from common.config import PAPER_INITIAL_ERROR_MM_RAD
 from common.errors import UserError
 from common.messages import TrainResult
 from common.pose import DOFS
-from services.cellrun import REPO, CellRun, CellSpec, Watch
+from services.cellconfig import load_cell_config
+from services.cellrun import CellRun, CellSpec, Watch
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -48,8 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(deterministic; default realtime 12 ms cycles)")
     parser.add_argument("--cycles", type=int, default=300,
                         help="servo cycles after the new car arrives (default 300)")
-    parser.add_argument("--config", default=str(REPO / "deploy" / "cell.toml"),
-                        help="cell configuration (default deploy/cell.toml)")
+    parser.add_argument("--config", default=None,
+                        help="cell configuration (default: the built-in one, which "
+                             "deploy/cell.toml spells out)")
     parser.add_argument("--no-disturb", action="store_true",
                         help="switch the lamp, sparks and reflections off")
 
@@ -104,11 +106,15 @@ def _print_summary(s: dict, result: TrainResult, watch: Watch, record: Path) -> 
 def run(args: argparse.Namespace) -> int:
     """Run the demo; exit 0 when the servo converged."""
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    record = Path(args.record or REPO / "recordings" / f"demo-{stamp}.mcap").resolve()
-    record.parent.mkdir(parents=True, exist_ok=True)
-    config = Path(args.config).resolve()
-    if not config.is_file():
-        raise UserError(f"cell config {config} does not exist")
+    record = Path(args.record or Path("recordings") / f"demo-{stamp}.mcap").resolve()
+    try:
+        record.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot make the recording folder {record.parent}: {exc}") from None
+    config = None
+    if args.config is not None:
+        config = Path(args.config).resolve()
+        load_cell_config(config)  # a bad file stops here with one line, before any process
     spec = CellSpec(lockstep=args.lockstep, seed=args.seed, estimator=args.estimator,
                     config=config, record=record, model=record.with_suffix(".model.json"),
                     disturb=not args.no_disturb)
