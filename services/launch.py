@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import dataclasses
 import os
 import signal
 import subprocess
@@ -32,7 +33,9 @@ ROUTER_SERVICE = "zenoh-router"
 
 
 def load_host_file(path: str | Path) -> tuple[HostSpec, Path | None]:
-    """Read and validate a host file; returns the spec and the resolved cell-config path."""
+    """Read and validate a host file; returns the spec and the resolved cell-config path.
+
+    The spec's ``zenoh_config``, when set, is resolved relative to the host file too."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -49,6 +52,12 @@ def load_host_file(path: str | Path) -> tuple[HostSpec, Path | None]:
     config = (path.parent / spec.config).resolve() if spec.config else None
     if config is not None and not config.is_file():
         raise UserError(f"host file {path}: cell config {config} does not exist")
+    if spec.zenoh_config:
+        zenoh_config = (path.parent / spec.zenoh_config).resolve()
+        if not zenoh_config.is_file():
+            raise UserError(f"host file {path}: Zenoh config {zenoh_config} does not exist "
+                            f"(make it with `python -m deploy.make_certs`, see docs/DEPLOY.md)")
+        spec = dataclasses.replace(spec, zenoh_config=str(zenoh_config))
     return spec, config
 
 
@@ -61,7 +70,7 @@ def service_argv(spec: HostSpec, service: ServiceSpec, cell_config: Path | None,
         argv += [a for e in spec.connect if e != spec.router for a in ("--connect", e)]
     else:
         argv += [a for e in spec.endpoints_to_connect() for a in ("--connect", e)]
-        argv += ["--listen", f"tcp/{spec.listen_host}:0"]
+        argv += ["--listen", spec.listen_endpoint()]
         if cell_config is not None and "--config" not in service.args:
             argv += ["--config", str(cell_config)]
     if spec.zenoh_config:

@@ -28,14 +28,14 @@ def trained_cell(tmp_path_factory):
 
 
 def test_training_over_zenoh_gives_an_accepted_model_file(trained_cell):
-    cell, result = trained_cell
+    _cell, result = trained_cell
     assert result.ok, result.message
     assert Path(result.model_path).is_file()
     assert result.samples > 0 and '"format": "ibvs-jacobian/1"' in result.model_json
 
 
 def test_servo_converges_from_the_papers_initial_error(trained_cell):
-    cell, result = trained_cell
+    cell, _result = trained_cell
     start = cell.servo(list(PAPER_INITIAL_ERROR_MM_RAD), cycles=120)
     errors = np.array([cell.watch.truth[i] for i in sorted(cell.watch.truth) if i > start])
     k = cycles_to_converge(errors[:120], TOLERANCE_MM_RAD, STAY_CYCLES)

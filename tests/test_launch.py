@@ -30,11 +30,11 @@ def _wait_for(condition, timeout_s=20.0, poll=None):
 
 
 def test_host_file_is_validated_with_messages_naming_the_key():
-    with pytest.raises(ConfigError, match="zenoh.router"):
+    with pytest.raises(ConfigError, match=r"zenoh\.router"):
         parse_host({**HOST, "zenoh": {"router": "127.0.0.1:7447"}})
     with pytest.raises(ConfigError, match="unique"):
         parse_host({**HOST, "service": HOST["service"] * 2})
-    with pytest.raises(ConfigError, match="no \\[\\[service\\]\\]"):
+    with pytest.raises(ConfigError, match=r"no \[\[service\]\]"):
         parse_host({**HOST, "service": []})
     with pytest.raises(ConfigError, match="args"):
         parse_host({**HOST, "service": [{"name": "x", "args": []}]})
