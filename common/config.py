@@ -24,9 +24,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
+from common.configmap import check_keys
 from common.control import ServoConfig
 from common.errors import ConfigError
 from common.krc import KrcConfig
@@ -45,13 +46,7 @@ PAPER_INITIAL_ERROR_MM_RAD = (10.0, 5.0, 10.0, 0.01, 0.01, 0.01)
 
 def _plain(cls: type, table: Mapping[str, Any], section: str) -> Any:
     """A flat frozen dataclass from a TOML table; unknown keys are a ConfigError."""
-    if not isinstance(table, Mapping):
-        raise ConfigError(f"[{section}] must be a table")
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ConfigError(f"{section}.{unknown[0]}: unknown key; known keys are "
-                          f"{', '.join(sorted(known))}")
+    check_keys(cls, table, section)
     try:
         return cls(**dict(table))
     except (TypeError, ValueError) as exc:

@@ -27,11 +27,12 @@ The correction is never NaN and is clamped per axis to ``max_step_mm`` / ``max_s
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
+from common.configmap import check_keys
 from common.errors import ConfigError
 from common.pose import mm_deg_to_mm_rad, mm_rad_to_mm_deg, pose_difference_mm_rad
 
@@ -115,11 +116,7 @@ class ServoConfig:
         """Build from a mapping (the ``[servo]`` table); missing keys take the defaults.
 
         A scalar gain applies to all six DOFs. Raises ConfigError naming the key."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(table) - known)
-        if unknown:
-            raise ConfigError(f"{prefix}.{unknown[0]}: unknown key; known keys are "
-                              f"{', '.join(sorted(known))}")
+        check_keys(cls, table, prefix)
         values = dict(table)
         for name in ("kp", "ki", "kd"):
             if isinstance(values.get(name), int | float) and not isinstance(values[name], bool):

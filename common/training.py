@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from common.configmap import check_keys
 from common.control import clamp_step_mm_deg
 from common.errors import ConfigError
 from common.pose import DOFS, mm_deg_to_mm_rad, pose_difference_mm_rad
@@ -82,11 +83,7 @@ class TrainingPlan:
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any], prefix: str = "training") -> TrainingPlan:
         """Build from a mapping (the ``[training]`` table); missing keys take the defaults."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(table) - known)
-        if unknown:
-            raise ConfigError(f"{prefix}.{unknown[0]}: unknown key; known keys are "
-                              f"{', '.join(sorted(known))}")
+        check_keys(cls, table, prefix)
         try:
             return cls(**dict(table))
         except ConfigError as exc:

@@ -19,6 +19,20 @@ def add_config_argument(parser: argparse.ArgumentParser) -> None:
                              "which deploy/cell.toml spells out")
 
 
+def read_toml(path: str | Path, what: str) -> dict:
+    """Parse a TOML file; a missing, unreadable or malformed file is one-line UserError that
+    names ``what`` it is ("cell config", "host file") and the file."""
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{what} {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"cannot read {what} {path}: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{what} {path} is not valid TOML: {exc}") from None
+
+
 def load_cell_config(path: str | Path | None) -> CellConfig:
     """The validated cell configuration; defaults when ``path`` is None.
 
@@ -27,15 +41,7 @@ def load_cell_config(path: str | Path | None) -> CellConfig:
     """
     if path is None:
         return cell_config_from_mapping({})
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise UserError(f"cell config {path} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"cannot read cell config {path}: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"cell config {path} is not valid TOML: {exc}") from None
+    data = read_toml(path, "cell config")
     try:
         return cell_config_from_mapping(data)
     except (UserError, ValueError) as exc:

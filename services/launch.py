@@ -21,13 +21,13 @@ import subprocess
 import sys
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
 from common.errors import UserError
 from common.hostfile import Backoff, HostSpec, ServiceSpec, parse_host
+from services.cellconfig import read_toml
 
 ROUTER_SERVICE = "zenoh-router"
 
@@ -37,14 +37,7 @@ def load_host_file(path: str | Path) -> tuple[HostSpec, Path | None]:
 
     The spec's ``zenoh_config``, when set, is resolved relative to the host file too."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise UserError(f"host file {path} does not exist; see deploy/hosts/") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"cannot read host file {path}: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"host file {path} is not valid TOML: {exc}") from None
+    data = read_toml(path, "host file")
     try:
         spec = parse_host(data)
     except UserError as exc:

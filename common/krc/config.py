@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
+from common.configmap import check_keys
 from common.errors import ConfigError
 
 DEFAULT_START_POSE_MM_DEG: tuple[float, ...] = (1500.0, 0.0, 1300.0, 0.0, 0.0, 180.0)
@@ -66,11 +67,7 @@ class KrcConfig:
         """Build from a mapping (e.g. the ``[robot]`` table of a cell TOML); missing keys
         take the defaults. Raises ConfigError naming ``prefix.key`` for an unknown key, a
         wrong type or a value out of range."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(table) - known)
-        if unknown:
-            raise ConfigError(f"{prefix}.{unknown[0]}: unknown key; known keys are "
-                              f"{', '.join(sorted(known))}")
+        check_keys(cls, table, prefix)
         try:
             return cls(**dict(table))
         except ConfigError as exc:

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from common.configmap import dataclass_from_mapping
 from common.pose import (
     add_correction,
     invert,
@@ -41,7 +42,6 @@ from common.pose import (
     pose_difference_mm_rad,
     pose_from_matrix,
 )
-from common.sim._mapping import dataclass_from_mapping
 from common.sim.camera import Intrinsics, MountedCamera, look_at, undistortion_map
 from common.sim.disturb import KINDS, Disturbance
 from common.sim.geometry import CORNER_SIGNS, SunroofGeometry

@@ -1,4 +1,10 @@
-"""Build a frozen config dataclass from a plain mapping (a TOML table), strictly."""
+"""Config dataclasses from plain mappings (TOML tables), strictly: one place for the rules.
+
+Every section of the cell config (common/config.py) is a frozen dataclass validated in its
+``__post_init__``; these helpers do what is the same for all of them: refuse unknown keys
+(naming the known ones) and, for :func:`dataclass_from_mapping`, check value types against
+the defaults and build nested dataclasses from nested tables.
+"""
 
 from __future__ import annotations
 
@@ -32,6 +38,17 @@ def _coerce(name: str, value: Any, default: Any) -> Any:
     return value
 
 
+def check_keys(cls: type, table: Mapping[str, Any], section: str) -> None:
+    """Raise ConfigError for a key of ``table`` that is not a field of dataclass ``cls``."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"[{section}] must be a table of keys, got {type(table).__name__}")
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ConfigError(f"{section}.{unknown[0]}: unknown key; known keys are "
+                          f"{', '.join(sorted(known))}")
+
+
 def dataclass_from_mapping(cls: type[T], mapping: Mapping[str, Any], section: str) -> T:
     """``cls(**mapping)`` with unknown keys and wrong types reported as ConfigError.
 
@@ -39,12 +56,7 @@ def dataclass_from_mapping(cls: type[T], mapping: Mapping[str, Any], section: st
     Fields that are themselves dataclasses are built from nested mappings. A ValueError from
     the dataclass's own validation is re-raised as ConfigError naming the section.
     """
-    if not isinstance(mapping, Mapping):
-        raise ConfigError(f"[{section}] must be a table of keys, got {type(mapping).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(mapping) - set(fields))
-    if unknown:
-        raise ConfigError(f"[{section}] unknown key(s) {unknown}; known: {sorted(fields)}")
+    check_keys(cls, mapping, section)
     defaults = cls()  # type: ignore[call-arg]
     kwargs = {}
     for key, value in mapping.items():
