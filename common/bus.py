@@ -78,7 +78,8 @@ class BusConfig:
     ``tcp/127.0.0.1:0``, loopback only), ``connect`` (default the well-known
     ``tcp/127.0.0.1:7447``), multicast scouting off unless ``multicast``, gossip on.
     With ``config_file`` (a Zenoh JSON5 config) the file is the base and only explicitly given
-    ``listen``/``connect`` endpoints override it.
+    ``listen``/``connect`` endpoints override it, and a ``mode`` other than the default peer
+    (``ibvs zenoh-router`` runs with the host's file in router mode).
     """
 
     mode: str = "peer"
@@ -113,7 +114,8 @@ class BusConfig:
             except Exception as exc:  # zenoh raises ZError or ValueError for a bad file
                 raise ConfigError(f"cannot read Zenoh config {self.config_file!r}: {exc}"
                                   ) from None
-            overrides = {"listen/endpoints": self.listen, "connect/endpoints": self.connect}
+            overrides = {"listen/endpoints": self.listen, "connect/endpoints": self.connect,
+                         "mode": self.mode if self.mode != "peer" else ""}
             overrides = {k: v for k, v in overrides.items() if v}
         else:
             conf = zenoh.Config()

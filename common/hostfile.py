@@ -10,8 +10,10 @@ A host file is TOML (``deploy/hosts/*.toml``)::
     [zenoh]
     router = "tcp/127.0.0.1:7447"  # this host runs a Zenoh router here ("" = none)
     connect = []                   # other hosts' routers (several hosts)
-    listen_host = "127.0.0.1"      # services listen on this address, on a free port
-    config = ""                    # optional Zenoh JSON5 file for every service (TLS, ACL)
+    listen_host = "127.0.0.1"      # services listen on this address, on a free port;
+                                   # "tls/192.0.2.11" = on TLS (with a TLS config below)
+    config = ""                    # optional Zenoh JSON5 file for every service (TLS, ACL),
+                                   # relative to the host file
 
     [[service]]
     name = "robot-adapter"
@@ -19,7 +21,8 @@ A host file is TOML (``deploy/hosts/*.toml``)::
     restart = true                 # restart on crash, with backoff
 
 Every service is started as its own process ``python -m services.cli ARGS... --cell C
---connect ROUTER... --listen tcp/LISTEN_HOST:0``: each keeps a direct link to the peers it
+--connect ROUTER... --listen tcp/LISTEN_HOST:0`` (``PROTO/HOST:0`` when ``listen_host`` names a
+protocol): each keeps a direct link to the peers it
 learns of by gossip, so the router is only needed for discovery.
 
 This module is pure: it validates a parsed mapping; reading the file is the launcher's job.
@@ -64,6 +67,12 @@ class HostSpec:
         """What every service connects to: this host's router, then the other hosts'."""
         own = (self.router,) if self.router else ()
         return own + tuple(e for e in self.connect if e != self.router)
+
+    def listen_endpoint(self) -> str:
+        """Where every service listens, on a free port: ``tcp/HOST:0`` for a bare
+        ``listen_host``, ``PROTO/HOST:0`` for ``listen_host = "PROTO/HOST"`` (e.g. ``tls``)."""
+        base = self.listen_host if "/" in self.listen_host else f"tcp/{self.listen_host}"
+        return f"{base}:0"
 
 
 def _str(table: Mapping[str, Any], key: str, where: str, default: str | None = None) -> str:
@@ -125,7 +134,7 @@ def parse_host(data: Mapping[str, Any]) -> HostSpec:
         raise ConfigError(f"service names must be unique on a host; repeated: {duplicates}")
     if not services:
         raise ConfigError("the host file lists no [[service]]; add at least one")
-    return HostSpec(
+    spec = HostSpec(
         name=_str(host, "name", "host", "host"),
         cell=cell,
         config=_str(host, "config", "host", ""),
@@ -135,6 +144,8 @@ def parse_host(data: Mapping[str, Any]) -> HostSpec:
         zenoh_config=_str(zenoh, "config", "zenoh", ""),
         services=services,
     )
+    _check_endpoint(spec.listen_endpoint(), "zenoh.listen_host")
+    return spec
 
 
 @dataclass(frozen=True)
