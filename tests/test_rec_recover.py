@@ -1,0 +1,70 @@
+"""`ibvs recover` on the file of a recorder killed with SIGKILL: everything up to its last
+flush comes back, in a finished MCAP file the official reader opens."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from common.bus import Bus, BusConfig, poll_until
+from common.messages import RobotState
+from services.recorder import read_recording
+from tests.test_recorder import TIMEOUT_S, free_endpoint, start_recorder
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _state(i: int) -> RobotState:
+    return RobotState(ipoc=i, rist=[float(i)] * 6, rsol=[0.0] * 6, delay=0, status="running",
+                      stop_reason="")
+
+
+def _ibvs(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.integration
+def test_recover_gets_everything_up_to_the_last_flush_after_sigkill(tmp_path):
+    ep, out = free_endpoint(), tmp_path / "killed.mcap"
+    tmp = out.with_name(out.name + ".tmp")
+    proc = start_recorder("rk", ep, "-o", str(out))
+    try:
+        with Bus("rk", "pub", BusConfig(connect=(ep,))) as bus:
+            assert bus.wait_for_alive(["recorder"], TIMEOUT_S)
+            pub = bus.publisher(RobotState)
+            assert pub.wait_for_subscribers(TIMEOUT_S)
+            sent = [pub.put(_state(i)).encode() for i in range(300)]
+            assert poll_until(lambda: tmp.exists() and len(read_recording(tmp)) == 300,
+                              TIMEOUT_S)  # flushed: on disk
+            sent += [pub.put(_state(i)).encode() for i in range(300, 600)]
+            os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.communicate(timeout=TIMEOUT_S)
+    on_disk = [m.data for m in read_recording(tmp)]
+    assert len(on_disk) >= 300 and on_disk == sent[:len(on_disk)]
+    with open(tmp, "rb") as f, pytest.raises(Exception):  # noqa: B017 - any reader error
+        list(make_reader(f).iter_messages())
+
+    fixed = tmp_path / "fixed.mcap"
+    done = _ibvs("recover", str(tmp), "-o", str(fixed))
+    assert done.returncode == 0, done.stderr
+    assert f"salvaged {len(on_disk)} messages" in done.stdout
+    assert "lost" in done.stdout and "without a footer" in done.stdout
+    with open(fixed, "rb") as f:  # finished: the indexed reader works
+        reader = make_reader(f)
+        got = [(c.topic, m.data, m.sequence) for _s, c, m in reader.iter_messages()]
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert [d for _t, d, _s in got] == on_disk
+    assert [s for _t, _d, s in got] == list(range(len(on_disk)))
+    assert {t for t, _d, _s in got} == {"ibvs/rk/robot/state"}
+    assert int(meta["ibvs.recover"]["lost_bytes"]) == tmp.stat().st_size - int(
+        meta["ibvs.recover"]["salvaged_to_byte"])
+    assert not fixed.with_name(fixed.name + ".tmp").exists()
