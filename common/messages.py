@@ -374,7 +374,7 @@ class Message:
     @classmethod
     def json_schema(cls) -> dict[str, Any]:
         """The JSON schema (draft 2020-12) of the msgpack map of this message."""
-        doc = (cls.__doc__ or "").strip().split("\n\n")[0].replace("\n", " ")
+        doc = " ".join((cls.__doc__ or "").strip().split("\n\n")[0].split())
         return {
             "$schema": JSON_SCHEMA_DIALECT,
             "$id": f"ibvs/{PROTOCOL_VERSION}/{cls.__name__}",
