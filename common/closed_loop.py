@@ -38,11 +38,11 @@ TRAIN_DISTURBANCES = DisturbanceConfig(lamp_rate=0.01, spark_rate=0.05)
 """Lamp and sparks on during training (the paper's lamp)."""
 SERVO_DISTURBANCES = DisturbanceConfig(spark_rate=0.02)
 """Sparks during servoing."""
-FIT_SIGMA_PX2 = 4.0
-"""GM scale for the fit, px^2 (the paper: set empirically). Not the automatic one: over the
-paper's ranges the simulated features curve away from a line by up to about 1.3 px (a, b
-sweeps), so a scale from the extractor's noise alone (about 0.05-0.2 px) makes the sweep ends
-look like outliers and the support test rejects good coefficients."""
+FIT_SIGMA_PX2: float | None = None
+"""GM scale for the fit, px^2; None: the estimator's automatic one. (With the paper's straight
+line the simulated sweeps curve by up to ~1.3 px at the ends of the a, b sweeps and a scale
+from the extractor's noise rejected good coefficients; the default quadratic feature model of
+common.jacobian.build_model removes that, so the automatic scale works.)"""
 
 
 @dataclass(frozen=True)
