@@ -26,7 +26,7 @@ import numpy as np
 from common.closed_loop import STAY_CYCLES, TOLERANCE_MM_RAD, cycles_to_converge
 from common.config import PAPER_INITIAL_ERROR_MM_RAD
 from common.errors import UserError
-from common.messages import TrainResult
+from common.messages import RobotState, TrainResult
 from common.pose import DOFS
 from services.cellconfig import load_cell_config
 from services.cellrun import CellRun, CellSpec, Watch
@@ -84,7 +84,8 @@ def summarize(watch: Watch, start_ipoc: int, cycles: int) -> dict:
             "final_error": err[-1] if len(err) else np.full(6, np.nan)}
 
 
-def _print_summary(s: dict, result: TrainResult, watch: Watch, record: Path) -> None:
+def _print_summary(s: dict, result: TrainResult, state: RobotState | None,
+                   record: Path) -> None:
     outliers = "?"
     if result.model_json:
         outliers = str(int(np.sum(json.loads(result.model_json).get("n_rejected", [[0]]))))
@@ -96,7 +97,6 @@ def _print_summary(s: dict, result: TrainResult, watch: Watch, record: Path) -> 
         f"{d} {v:.4f} mm" if i < 3 else f"{d} {v:.6f} rad" for i, (d, v) in
         enumerate(zip(DOFS, s["steady_rms"], strict=True))))
     print(f"training outliers  : {outliers} samples down-weighted by the robust fit")
-    state = watch.last_state
     print(f"late cycles        : {state.delay if state else '?'} "
           f"(robot {state.status if state else '?'})")
     print(f"model              : {result.model_path or 'none'}")
@@ -132,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
               f"{args.cycles} cycles ...", flush=True)
         start = cell.servo(args.initial_error, args.cycles)
         cell.ask("servo", "hold")
+        end_state = cell.watch.last_state  # before the shutdown's final "stopped" state
     print("cell stopped", flush=True)
     summary = summarize(cell.watch, start, args.cycles)
-    _print_summary(summary, result, cell.watch, record)
+    _print_summary(summary, result, end_state, record)
     return 0 if summary["cycles_to_converge"] is not None else 1
