@@ -222,3 +222,35 @@ def test_sensor_maps_a_millisecond_ipoc_to_cycles_and_echoes_it_unchanged():
     assert parse_sen(sensor.answer(pkt, None)).ipoc == 4208232
     with pytest.raises(ValueError, match="ipoc_step"):
         RsiSensor(ipoc_step=0)
+
+
+# -- the deploy files agree with the code -----------------------------------------------------
+
+def test_the_example_rsi_config_sends_and_receives_what_the_adapter_expects():
+    import xml.etree.ElementTree as ET  # our own trusted file, not a packet
+    from pathlib import Path
+
+    from common.krc.rsi import POSE_ATTRS, SEN_TYPE
+
+    root = ET.parse(Path(__file__).parents[1] / "deploy" / "rsi" / "ibvs_rsi_ethernet.xml"
+                    ).getroot()
+    assert root.findtext("CONFIG/SENTYPE") == SEN_TYPE
+    assert root.findtext("CONFIG/ONLYSEND") == "FALSE"
+    sent = {e.get("TAG") for e in root.iter("ELEMENT") if e in root.find("SEND/ELEMENTS")}
+    assert {"DEF_RIst", "DEF_RSol", "DEF_Delay"} <= sent
+    received = [(e.get("TAG"), e.get("INDX"), e.get("HOLDON"))
+                for e in root.find("RECEIVE/ELEMENTS")]
+    assert received == [(f"RKorr.{a}", str(i), "0") for i, a in enumerate(POSE_ATTRS, 1)]
+
+
+def test_the_real_robot_host_file_runs_the_adapter_on_the_rsi_backend():
+    from pathlib import Path
+
+    from services.launch import load_host_file
+
+    spec, config = load_host_file(Path(__file__).parents[1] / "deploy" / "hosts"
+                                  / "servo-pc-real-robot.toml")
+    adapter = next(s for s in spec.services if s.name == "robot-adapter")
+    assert adapter.args[adapter.args.index("--backend") + 1] == "rsi-udp"
+    assert "--rsi-listen" in adapter.args and config is not None
+    assert "sim-world" not in {s.name for s in spec.services}
