@@ -6,8 +6,10 @@ disturbances); a directory of image files, a video file and a camera device are 
 The camera worker cannot tell them apart.
 
 ``roi`` is a hint: the window the corner tracker will search. The simulated source renders only
-that window in full detail when it is given (the rest of the frame is filled cheaply), which is
-what keeps four cameras at 83 frames/s on two cores; real sources ignore it.
+that window in full detail when it is given, which is what keeps four cameras at 83 frames/s on
+two cores; real sources ignore it. With ``window_only`` the simulated source hands out just the
+window (``Grabbed.origin_px`` says where it lies in the frame) and computes nothing outside it;
+otherwise the rest of the frame is a cheap coarse fill.
 """
 
 from __future__ import annotations
@@ -22,17 +24,24 @@ import numpy as np
 
 from common.errors import UserError
 from common.sim import DisturbanceConfig, Disturber, SimCell
+from common.sim.disturb import KINDS
+from common.sim.render import CameraView, clip_roi, render_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
 
 
 @dataclass(frozen=True)
 class Grabbed:
-    """One frame: the grey image (or None when the source had none) and what it contained."""
+    """One frame: the grey image (or None when the source had none) and what it contained.
+
+    ``origin_px`` (x0, y0): where the image's top-left pixel lies in the camera's frame; not
+    (0, 0) only when a source handed out just the ``roi`` window.
+    """
 
     image: np.ndarray | None
     reason: str = ""
     disturbances: tuple[str, ...] = ()
+    origin_px: tuple[int, int] = (0, 0)
 
 
 class FrameSource(Protocol):
@@ -136,17 +145,54 @@ def open_source(spec: str) -> FrameSource:
                     f"video:FILE or device:N")
 
 
+def window_view(view: CameraView, box: tuple[int, int, int, int],
+                margin_px: int) -> tuple[CameraView, tuple[int, int, int, int]]:
+    """The view of the sub-image ``box`` grown by ``margin_px`` (clipped to the frame), and
+    where ``box`` lies inside it as ``(x, y, w, h)``.
+
+    The per-pixel maps (rays, vignetting, noise tile) are sliced, not copied; the corner (for
+    the disturbances) moves into the sub-image's coordinates.
+    """
+    H, W = view.gain.shape
+    x0, y0, w, h = box
+    ex0, ey0 = max(x0 - margin_px, 0), max(y0 - margin_px, 0)
+    ex1, ey1 = min(x0 + w + margin_px, W), min(y0 + h + margin_px, H)
+    pad_y, pad_x = view.noise.shape[0] - H, view.noise.shape[1] - W
+    sub = CameraView(plane_from_ray=view.plane_from_ray,
+                     corner_px=view.corner_px - np.array([ex0, ey0], float),
+                     edge_dirs_px=view.edge_dirs_px, rays=view.rays[ey0:ey1, ex0:ex1],
+                     gain=view.gain[ey0:ey1, ex0:ex1],
+                     noise=view.noise[ey0:ey1 + pad_y, ex0:ex1 + pad_x])
+    return sub, (x0 - ex0, y0 - ey0, w, h)
+
+
+def _clip_or_none(roi: tuple[int, int, int, int], width_px: int,
+                  height_px: int) -> tuple[int, int, int, int] | None:
+    """``roi`` clipped to the frame, or None when nothing of it is inside (render it whole)."""
+    try:
+        return clip_roi(roi, width_px, height_px)
+    except ValueError:
+        return None
+
+
 class SimSource:
     """The simulated cell as a camera: renders camera ``camera`` at the robot's actual pose.
 
     The car body pose and the disturbance process come from the current scene
     (:meth:`set_scene`); the pose the frame is exposed at is ``capture_latency_cycles`` old.
+    With a ``roi`` and ``window_only`` only that window is rendered and handed out (about a
+    quarter less work per frame than the coarse-filled frame): its pixels equal those of
+    ``SimCell.render(..., roi=roi)`` (same rng draws; the blur margin is rendered and cut off).
     """
 
     def __init__(self, cell: SimCell, camera: int, disturbances: DisturbanceConfig,
-                 capture_latency_cycles: int = 0) -> None:
+                 capture_latency_cycles: int = 0, window_only: bool = False) -> None:
         self.cell = cell
         self.camera = camera
+        self.window_only = window_only
+        self.scene = cell.config.scene()
+        self.look = cell.config.look
+        self.margin_px = int(np.ceil(3.0 * self.look.blur_sigma_px)) + 1  # >= the blur's
         self.disturbance_config = disturbances
         self.delay = PoseDelayLine(capture_latency_cycles)
         self.set_scene(car_pose_mm_deg=None, disturb=False, seed=0)
@@ -162,8 +208,15 @@ class SimSource:
              roi: tuple[int, int, int, int] | None) -> Grabbed:
         pose = self.delay.push(rist_mm_deg)
         active = self.disturber.next_frame(self.camera) if self.disturb else ()
-        frame = self.cell.render(self.camera, pose, self.car_pose, self.rng, active, roi)
-        return Grabbed(frame.image, "", frame.disturbances)
+        box = None if roi is None else _clip_or_none(roi, *self.cell.image_size)
+        if box is None or not self.window_only:
+            frame = self.cell.render(self.camera, pose, self.car_pose, self.rng, active, box)
+            return Grabbed(frame.image, "", frame.disturbances)
+        view, (x, y, w, h) = window_view(self.cell.camera_view(self.camera, pose, self.car_pose),
+                                         box, self.margin_px)
+        image = render_image(view, self.scene, self.look, self.rng, active)[y:y + h, x:x + w]
+        kinds = tuple(k for k in KINDS if any(d.kind == k for d in active))
+        return Grabbed(image, "", kinds, origin_px=(box[0], box[1]))
 
     def close(self) -> None:
         """Nothing to release."""
