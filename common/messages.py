@@ -60,6 +60,9 @@ def _type_error(name: str, expected: str, value: Any) -> MessageError:
 
 
 def _is_real(value: Any) -> bool:
+    kind = type(value)
+    if kind is float or kind is int:  # the decoded case, without the slow ABC check
+        return True
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
@@ -72,7 +75,8 @@ class Int(Spec):
     description: str = ""
 
     def check(self, name: str, value: Any) -> int:
-        if not isinstance(value, numbers.Integral) or isinstance(value, bool):
+        if type(value) is not int and (not isinstance(value, numbers.Integral)
+                                       or isinstance(value, bool)):
             raise _type_error(name, "an integer", value)
         if not self.lo <= value <= self.hi:
             raise MessageError(f"field {name!r} must be in [{self.lo}, {self.hi}], got {value}")
@@ -130,7 +134,8 @@ class Vec(Spec):
     description: str = ""
 
     def check(self, name: str, value: Any) -> tuple[float, ...]:
-        if isinstance(value, str | bytes | Mapping) or not hasattr(value, "__len__"):
+        if type(value) not in (list, tuple) and (isinstance(value, str | bytes | Mapping)
+                                                 or not hasattr(value, "__len__")):
             raise _type_error(name, f"an array of {self.length} floats", value)
         if len(value) != self.length:
             raise MessageError(f"field {name!r} must have exactly {self.length} values "
