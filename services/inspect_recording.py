@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from mcap.exceptions import EndOfFile, InvalidMagic
+from mcap.exceptions import EndOfFile
 from mcap.records import (
     Attachment,
     Channel,
@@ -102,7 +102,7 @@ def scan_records(path: str | Path, on_bad_chunk: Callable[[int, Exception], None
 
 def _scan(p: Path, stream: BinaryIO, on_bad_chunk) -> Iterator[tuple[int, McapRecord]]:
     reader = StreamReader(stream, emit_chunks=True, record_size_limit=max(p.stat().st_size, 1))
-    started, skipped = False, 0
+    started = False
     try:
         for record in reader.records:
             started = True
@@ -115,13 +115,10 @@ def _scan(p: Path, stream: BinaryIO, on_bad_chunk) -> Iterator[tuple[int, McapRe
                 if on_bad_chunk is None:
                     raise
                 on_bad_chunk(stream.tell(), exc)
-                skipped += 1
                 continue
             for r in inner:
                 yield stream.tell(), r
     except Exception as exc:  # McapError, struct.error, zstd, ...: classified below
-        if isinstance(exc, InvalidMagic) and started and skipped:
-            return  # pragma: no cover - trailing magic after skipped chunks
         raise _problem(p, exc, stream.tell(), started) from None
 
 
@@ -224,18 +221,6 @@ def load_recording(path: str | Path, keep: Callable[[str], bool] = lambda _t: Tr
 
 
 # ----------------------------------------------------------------------------- typed content
-
-def decode_all(messages: list[RecordedMessage], msg_type: type, what: str) -> list[Any]:
-    """Decode every payload as ``msg_type``; one that does not raises UserError naming it."""
-    out = []
-    for i, m in enumerate(messages):
-        try:
-            out.append(msg_type.decode(m.data))
-        except MessageError as exc:
-            raise UserError(f"{what} message {i} on {m.topic} (log time {m.log_time}) does not "
-                            f"decode as {msg_type.__name__}: {exc}") from None
-    return out
-
 
 def decode_valid(messages: list[RecordedMessage], msg_type: type) -> list[Any]:
     """The payloads that decode as ``msg_type`` (the rest skipped: analysis, not training)."""
