@@ -302,11 +302,97 @@ def cell(tmp_path_factory):
         run.close()
 
 
-pytestmark = [pytest.mark.netns, pytest.mark.integration]
+# -- the deployment files, without namespaces -----------------------------------------------------
+
+def _committed_hosts():
+    from deploy.zenoh_config import load_hosts
+
+    return [spec for spec, _ in load_hosts(sorted((REPO / "deploy" / "hosts").glob(
+        "four-host-*.toml")))]
 
 
-# -- the tests ------------------------------------------------------------------------------------
+def _allowed(acl: dict, host: str, message: str, key: str) -> bool:
+    """Whether ``acl`` lets ``host`` send ``message`` on the concrete ``key`` in (ingress)."""
+    rules = {r["id"]: r for r in acl["rules"]}
+    for policy in acl["policies"]:
+        if host not in policy["subjects"]:
+            continue
+        for rule in map(rules.get, policy["rules"]):
+            if message in rule["messages"] and "ingress" in rule["flows"] and any(
+                    _key_matches(pattern, key) for pattern in rule["key_exprs"]):
+                return True
+    return False
 
+
+def _key_matches(pattern: str, key: str) -> bool:
+    regex = re.escape(pattern).replace(r"\*\*", ".*").replace(r"\*", "[^/]*")
+    return re.fullmatch(regex, key) is not None
+
+
+def test_access_control_gives_each_key_to_the_host_that_runs_its_service():
+    from deploy.zenoh_config import access_control
+
+    acl = access_control(_committed_hosts())
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    owners = {"robot/correction": {"servo-pc"}, "robot/state": {"robot-pc"},
+              "camera/1/corner": {"camera-pc-1"}, "camera/2/corner": {"camera-pc-1"},
+              "camera/3/corner": {"camera-pc-2"}, "camera/4/corner": {"camera-pc-2"},
+              "servo/status": {"servo-pc"}, "sim/truth": {"robot-pc"}}
+    for key, hosts in owners.items():
+        allowed = {h for h in HOSTS if _allowed(acl, h, "put", f"ibvs/cell1/{key}")}
+        assert allowed == hosts, (key, allowed)
+    assert {h for h in HOSTS if _allowed(acl, h, "query", "ibvs/cell1/robot/command")} == {
+        "servo-pc"}
+    assert _allowed(acl, "camera-pc-2", "liveliness_token", "ibvs/cell1/alive/camera-3")
+    assert not _allowed(acl, "camera-pc-2", "liveliness_token", "ibvs/cell1/alive/fusion-servo")
+    assert all(_allowed(acl, h, "declare_subscriber", "ibvs/cell1/**") for h in HOSTS)
+
+
+def test_each_host_certificate_names_the_host_and_its_address(tmp_path):
+    pytest.importorskip("cryptography")
+    from cryptography import x509
+
+    from deploy.make_certs import main as make_certs
+
+    paths = sorted((REPO / "deploy" / "hosts").glob("four-host-*.toml"))
+    assert make_certs(["--out", str(tmp_path), *map(str, paths)]) == 0
+    ca = x509.load_pem_x509_certificate((tmp_path / "ca.crt").read_bytes())
+    for host in HOSTS:
+        cert = x509.load_pem_x509_certificate((tmp_path / f"{host}.crt").read_bytes())
+        cert.verify_directly_issued_by(ca)
+        assert cert.subject.rfc4514_string() == f"CN={host}"
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == [DOC_ADDRESS[host]]
+        assert (tmp_path / f"{host}.key").stat().st_mode & 0o077 == 0
+        assert (tmp_path / f"{host}.json5").stat().st_mode & 0o077 == 0
+    first = (tmp_path / "ca.crt").read_bytes()
+    assert make_certs(["--out", str(tmp_path), str(paths[0])]) == 0  # a host added later
+    assert (tmp_path / "ca.crt").read_bytes() == first, "the CA was replaced"
+
+
+def test_a_host_file_on_tls_listens_on_tls_and_names_its_config_relative_to_itself(tmp_path):
+    from common.errors import UserError
+    from services.launch import load_host_file, service_argv
+
+    text = (REPO / "deploy" / "hosts" / "four-host-robot-pc.toml").read_text()
+    host = tmp_path / "hosts" / "robot.toml"
+    host.parent.mkdir()
+    host.write_text(text.replace("/etc/robust-ibvs/zenoh.json5", "../secrets/robot.json5")
+                    .replace('"../cell.toml"', json.dumps(str(FAST))))
+    with pytest.raises(UserError, match=r"deploy\.make_certs"):
+        load_host_file(host)
+    (tmp_path / "secrets").mkdir()
+    (tmp_path / "secrets" / "robot.json5").write_text("{}")
+    spec, config = load_host_file(host)
+    argv = " ".join(service_argv(spec, spec.services[0], config, python="py"))
+    assert "--listen tls/192.0.2.24:0" in argv
+    assert f"--zenoh-config {tmp_path / 'secrets' / 'robot.json5'}" in argv
+
+
+# -- the cell in namespaces -----------------------------------------------------------------------
+
+@pytest.mark.netns
+@pytest.mark.integration
 def test_the_cell_trains_and_servos_across_four_hosts(cell):
     from common.closed_loop import STAY_CYCLES, TOLERANCE_MM_RAD, cycles_to_converge
     from common.config import PAPER_INITIAL_ERROR_MM_RAD
@@ -321,6 +407,8 @@ def test_the_cell_trains_and_servos_across_four_hosts(cell):
     assert state["status"] == "running", state
 
 
+@pytest.mark.netns
+@pytest.mark.integration
 def test_a_camera_host_cut_off_holds_the_servo_and_it_recovers(cell):
     from common.closed_loop import STAY_CYCLES, TOLERANCE_MM_RAD, cycles_to_converge
 
@@ -357,6 +445,8 @@ def _rogue_report(proc: subprocess.Popen) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
+@pytest.mark.netns
+@pytest.mark.integration
 def test_rogues_without_the_servo_certificate_never_move_the_robot(cell):
     servo_pid = cell.pid("servo-pc", "fusion-servo")
     os.kill(servo_pid, signal.SIGSTOP)  # nobody legitimate answers the cycles now
