@@ -262,9 +262,8 @@ class FourHostCell:
         return self.net.exec_argv(host, argv)
 
     def start_helper(self, host: str, role: str, config: str) -> Driver:
-        listen = ["--listen", f"tls/{ADDRESS[host]}:0"]
-        return Driver(self.helper_argv(host, role, config, *listen),
-                      self.work / f"{role}-{host}.err")
+        """A client that only connects out (no listener), as docs/DEPLOY.md runs one."""
+        return Driver(self.helper_argv(host, role, config), self.work / f"{role}-{host}.err")
 
     def rogue(self, host: str, config: str | Path, dx_mm: float, seconds: float = 4.0,
               max_cycles: int = 1000, blind_from: int | None = None) -> subprocess.Popen:
@@ -405,6 +404,11 @@ def test_the_cell_trains_and_servos_across_four_hosts(cell):
     assert k is not None and k <= 25, f"did not converge within 25 cycles (k={k})"
     state = cell.driver.call("state")
     assert state["status"] == "running", state
+    status = subprocess.run(cell.net.exec_argv("servo-pc", [  # the operator's command line
+        sys.executable, "-m", "services.cli", "status", "--cell", cell.cell, "--zenoh-config",
+        str(cell.work / "secrets" / "servo-pc.json5"), "--connect", router("servo-pc")]),
+        capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert status.returncode == 0, status.stdout + status.stderr
 
 
 @pytest.mark.netns
