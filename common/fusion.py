@@ -203,3 +203,104 @@ def _training_summary(plan: TrainingPlan) -> dict:
     return {"dofs": list(plan.dofs), "span_mm_deg": list(plan.span_mm_deg),
             "step_mm_deg": list(plan.step_mm_deg), "frames_per_pose": plan.frames_per_pose,
             "fd_frames": plan.fd_frames}
+
+
+@dataclass
+class StateFilter:
+    """Which ``robot/state`` messages open a cycle: the adapter's own stream, in order.
+
+    The adapter's stream moves ``ipoc`` and its publisher ``seq`` together (+1 each per
+    cycle; a lost message skips both alike), so a state is taken when
+    ``0 < ipoc - last_ipoc == seq - last_seq <= max_jump``. Everything else (a replayed or
+    duplicated state, a stale or far-future ipoc, an injected state whose ``seq`` does not
+    follow) is refused and counted in ``refused``. A restarted adapter counts from
+    ``ipoc`` 1, ``seq`` 0 again: after ``resync_after`` refused states that each follow the
+    previous refused one (+1 in both), that new stream is taken. Pure: no clock.
+    """
+
+    max_jump: int = 50
+    resync_after: int = 3
+    last: tuple[int, int] | None = None
+    refused: int = 0
+    resyncs: int = 0
+    _chain: tuple[int, int] | None = None
+    _chain_len: int = 0
+
+    def accept(self, ipoc: int, seq: int) -> bool:
+        """True when the state ``(ipoc, seq)`` is the next of the stream being followed."""
+        if self.last is None or _follows(self.last, ipoc, seq, self.max_jump):
+            self.last, self._chain, self._chain_len = (ipoc, seq), None, 0
+            return True
+        self.refused += 1
+        chained = self._chain is not None and _follows(self._chain, ipoc, seq, 1)
+        self._chain, self._chain_len = (ipoc, seq), (self._chain_len + 1 if chained else 1)
+        if self._chain_len >= self.resync_after:
+            self.last, self._chain, self._chain_len = (ipoc, seq), None, 0
+            self.resyncs += 1
+            return True
+        return False
+
+
+def _follows(last: tuple[int, int], ipoc: int, seq: int, max_jump: int) -> bool:
+    """``0 < ipoc - last_ipoc == seq - last_seq <= max_jump``."""
+    step = ipoc - last[0]
+    return 0 < step <= max_jump and seq - last[1] == step
+
+
+@dataclass
+class CameraWatchdog:
+    """Per-camera heartbeat: the last IPOC and ``seq`` heard from each camera worker and how
+    many cycles in a row it has sent nothing.
+
+    Liveliness sees a killed worker at once but a hung one (SIGSTOP, a GIL-bound hang) late
+    or never (ZENOH_MCAP.md); the 12 ms loop needs its own watchdog. A camera that sent no
+    corner for ``silent_after`` closed cycles in a row is *silent*: the servo stops waiting
+    for it (it answers on the others) until it is heard again. ``restarts`` counts a worker's
+    ``seq`` going back (a restarted process), ``seq_gaps`` the corners lost on the way.
+    Pure: cycles are the clock.
+    """
+
+    silent_after: int = 3
+    cameras: tuple[int, ...] = (1, 2, 3, 4)
+    last_ipoc: dict[int, int] = field(default_factory=dict)
+    last_seq: dict[int, int] = field(default_factory=dict)
+    silent_cycles: dict[int, int] = field(default_factory=dict)
+    restarts: int = 0
+    seq_gaps: int = 0
+
+    def heard(self, camera: int, ipoc: int, seq: int) -> None:
+        """A corner (valid or not) came from ``camera``: it is alive."""
+        last = self.last_seq.get(camera)
+        if last is not None and seq <= last:
+            self.restarts += 1
+        elif last is not None and seq > last + 1:
+            self.seq_gaps += seq - last - 1
+        self.last_seq[camera] = seq
+        self.last_ipoc[camera] = max(ipoc, self.last_ipoc.get(camera, ipoc))
+        self.silent_cycles[camera] = 0
+
+    def close(self, arrived: set[int]) -> None:
+        """A cycle was answered; ``arrived``: the cameras whose corner for it came."""
+        for cam in self.cameras:
+            self.silent_cycles[cam] = 0 if cam in arrived else self.silent_cycles.get(cam, 0) + 1
+
+    def silent(self) -> tuple[int, ...]:
+        """The cameras silent for ``silent_after`` cycles or more."""
+        return tuple(c for c in self.cameras if self.silent_cycles.get(c, 0) >= self.silent_after)
+
+    def awaited(self) -> tuple[int, ...]:
+        """The cameras a cycle waits for (all but the silent ones)."""
+        quiet = self.silent()
+        return tuple(c for c in self.cameras if c not in quiet)
+
+    def describe(self) -> str:
+        """E.g. ``"camera-2 silent for 14 cycles"`` ("" when none is silent)."""
+        return ", ".join(f"camera-{c} silent for {self.silent_cycles[c]} cycles"
+                         for c in self.silent())
+
+    def counters(self) -> dict[str, int]:
+        """``camera_N_silent_cycles`` per camera, ``silent_cameras``, restarts, seq gaps."""
+        out = {f"camera_{c}_silent_cycles": self.silent_cycles.get(c, 0) for c in self.cameras}
+        out.update(silent_cameras=len(self.silent()), camera_restarts=self.restarts,
+                   corner_seq_gaps=self.seq_gaps)
+        return out

@@ -7,19 +7,27 @@ corner with the OpenCV extractor (:class:`common.vision.tracker.CornerTracker`) 
 it with the IPOC of the robot state the frame was taken at. When it falls behind it skips to
 the newest robot state (counted, never queued up): a stale corner is worth nothing to a 12 ms
 loop.
+
+Bad input: only robot states that continue the adapter's stream are taken
+(:class:`common.fusion.StateFilter`, as in the fusion-servo: a replayed, stale, far-future or
+injected state is refused and counted), only a newer ``sim/scene`` changes the car (an older
+one only after it came ``SCENE_RESYNC`` times in a row: a restarted sim-world), and a frame
+that fails to render or track gives an invalid corner, never a crash.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import threading
 from dataclasses import dataclass
 
 import numpy as np
 
-from common.bus import Bus
+from common.bus import Bus, RateLimitedLog
 from common.config import CellConfig
+from common.fusion import StateFilter
 from common.messages import CameraCorner, RobotState, SimScene
 from common.sim import SimCell
 from common.vision.corners import ExtractorParams
@@ -34,6 +42,7 @@ from services.cellconfig import add_config_argument, load_cell_config
 from services.frame_sources import FrameSource, SimSource, open_source
 
 log = logging.getLogger("camera-worker")
+SCENE_RESYNC = 3
 
 
 class LatestSlot:
@@ -92,16 +101,25 @@ class CornerPipeline:
 
     def process(self, ipoc: int, rist_mm_deg: np.ndarray) -> tuple[float, float, bool, float,
                                                                      str]:
-        """Grab the frame of cycle ``ipoc`` and track: ``(x, y, valid, quality, reason)``."""
+        """Grab the frame of cycle ``ipoc`` and track: ``(x, y, valid, quality, reason)``.
+
+        A source may hand out only the search window (``Grabbed.origin_px``): the tracker then
+        works in the window's pixels (its whole-frame fallback searches only the window, never
+        pixels that were not rendered) and its corner is moved back to frame pixels.
+        """
         predicted = self._prediction()
         grabbed = self.source.grab(ipoc, rist_mm_deg, self._roi(predicted))
         if grabbed.image is None:
             return float("nan"), float("nan"), False, 0.0, grabbed.reason or "no-frame"
         last = self.tracker.last_valid_px
-        result = self.tracker.update(grabbed.image, predicted)
+        origin = np.asarray(grabbed.origin_px, float)
+        result = self.tracker.update(grabbed.image,
+                                     None if predicted is None else predicted - origin)
         if result.valid:
+            corner_px = np.array([result.x, result.y], float) + origin
+            self.tracker.last_valid_px = corner_px  # the tracker's anchor, in frame pixels
             self.previous_px = None if last is None else np.asarray(last, float)
-            return float(result.x), float(result.y), True, float(result.quality), ""
+            return float(corner_px[0]), float(corner_px[1]), True, float(result.quality), ""
         return float("nan"), float("nan"), False, float(result.quality), result.reason or "?"
 
 
@@ -109,7 +127,7 @@ def make_pipeline(cfg: CellConfig, camera: int, source_spec: str) -> CornerPipel
     """The worker's pipeline from the cell config and ``--source``."""
     if source_spec == "sim":
         source: FrameSource = SimSource(SimCell(cfg.sim), camera, cfg.disturbances,
-                                        cfg.camera.capture_latency_cycles)
+                                        cfg.camera.capture_latency_cycles, window_only=True)
     else:
         source = open_source(source_spec)
     params = TrackerParams(window_px=(cfg.camera.window_px, cfg.camera.window_px),
@@ -139,16 +157,40 @@ class CameraWorker:
         self.states = LatestSlot()
         self.scenes = LatestSlot()
         self.scene_id = -1
+        self.older_scene: tuple[int, int] = (-1, 0)  # (scene, times in a row) below ours
         self.frames = 0
+        self.failed_frames = 0
+        self.filter = StateFilter()
+        self._filter_lock = threading.Lock()
+        self._warn = RateLimitedLog(log)
         self.publisher = bus.publisher(CameraCorner, realtime=True, camera=camera)
-        bus.subscribe(RobotState.KEY, RobotState, lambda m, _k: self.states.put(m))
+        bus.subscribe(RobotState.KEY, RobotState, self._on_state)
         if isinstance(pipeline.source, SimSource):
             bus.subscribe(SimScene.KEY, SimScene, lambda m, _k: self.scenes.put(m))
 
+    def _on_state(self, state: RobotState, _key: str) -> None:
+        """Zenoh thread: keep the state if it continues the adapter's stream."""
+        with self._filter_lock:
+            ok = self.filter.accept(state.ipoc, state.seq)
+        if ok:
+            self.states.put(state)
+
+    def _scene_is_new(self, scene: SimScene) -> bool:
+        """A newer scene; an older one only after ``SCENE_RESYNC`` in a row (a restart)."""
+        if scene.scene > self.scene_id:
+            return True
+        if scene.scene == self.scene_id:
+            self.older_scene = (-1, 0)
+            return False
+        seen, times = self.older_scene
+        self.older_scene = (scene.scene, times + 1 if seen == scene.scene else 1)
+        return self.older_scene[1] >= SCENE_RESYNC
+
     def _apply_scene(self) -> None:
         scene = self.scenes.take(0.0)
-        if isinstance(scene, SimScene) and scene.scene != self.scene_id:
+        if isinstance(scene, SimScene) and self._scene_is_new(scene):
             assert isinstance(self.pipeline.source, SimSource)
+            self.older_scene = (-1, 0)
             self.pipeline.source.set_scene(np.array(scene.car_pose), scene.disturb, scene.seed)
             self.pipeline.reset()
             self.scene_id = scene.scene
@@ -158,7 +200,15 @@ class CameraWorker:
     def step(self, state: RobotState) -> None:
         """One frame for ``state``: extract and publish."""
         self._apply_scene()
-        x, y, valid, quality, reason = self.pipeline.process(state.ipoc, np.array(state.rist))
+        try:
+            x, y, valid, quality, reason = self.pipeline.process(state.ipoc,
+                                                                 np.array(state.rist))
+        except Exception as exc:  # a frame that cannot be made or tracked: no corner
+            self.failed_frames += 1
+            self._warn.warning("frame", f"camera {self.camera}: frame of ipoc {state.ipoc} "
+                                        f"failed ({type(exc).__name__}: {exc})")
+            x, y, valid, quality, reason = math.nan, math.nan, False, 0.0, "frame failed"
+            self.pipeline.reset()
         self.publisher.put(CameraCorner(camera=self.camera, ipoc=state.ipoc, x=x, y=y,
                                         valid=valid, quality=quality, reason=reason))
         self.frames += 1
@@ -191,7 +241,8 @@ def run(args: argparse.Namespace) -> int:
         worker = CameraWorker(bus, pipeline, args.camera)
         log.info("camera %d: %s source, trigger %s", args.camera, args.source, trigger)
         worker.run(stop, trigger, fps)
-        log.info("camera %d: %d frames, %d robot states skipped", args.camera, worker.frames,
-                 worker.states.overwritten)
+        log.info("camera %d: %d frames (%d failed), %d robot states skipped, %d refused",
+                 args.camera, worker.frames, worker.failed_frames, worker.states.overwritten,
+                 worker.filter.refused)
     pipeline.source.close()
     return 0

@@ -9,6 +9,15 @@ time, so a loaded machine never changes the result). The mode machine
 cycle; training publishes ``train/sample`` per frame, ``train/progress`` and ``train/result``
 (with the model JSON) and saves the model to ``<model_dir>/<task>.json``.
 
+Bad input never reaches the core: a ``robot/state`` opens a cycle only when it continues the
+adapter's stream (:class:`common.fusion.StateFilter`: ipoc and seq +1 together; replayed,
+stale, far-future or injected states are refused and counted), and a corner is grouped only
+when its key names its camera and its IPOC is not ahead of the newest state. A camera
+watchdog (:class:`common.fusion.CameraWatchdog`) tracks each worker's last IPOC and seq; a
+camera that sent nothing for ``--silent-after`` cycles (killed, or hung: liveliness does not
+see SIGSTOP for about 10 s) is reported in ``servo/status`` ("camera-2 silent for 14 cycles",
+counters ``camera_N_silent_cycles``) and no longer waited for until it is heard again.
+
 Commands on ``servo/command``: ``train``, ``servo``, ``hold``, ``idle``, ``status``.
 The service never reads ground truth (``sim/*``).
 """
@@ -29,7 +38,7 @@ import numpy as np
 from common.bus import Bus
 from common.config import CellConfig
 from common.errors import UserError
-from common.fusion import CycleOutput, FusionCore
+from common.fusion import CameraWatchdog, CycleOutput, FusionCore, StateFilter
 from common.grouping import CornerGrouper
 from common.jacobian import load_model, model_json, save_model
 from common.messages import (
@@ -53,6 +62,10 @@ from services.cellconfig import add_config_argument, load_cell_config
 
 log = logging.getLogger("fusion-servo")
 PROGRESS_EVERY_CYCLES = 25
+CORNER_AHEAD_CYCLES = 2
+"""A corner may be this many cycles ahead of the newest state seen (it is queued behind it)."""
+CORNER_HEARD_CYCLES = 50
+"""A corner older than this many cycles does not count as a heartbeat (a replay)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -67,6 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "latest, with the corners that came (default 7 ms of the 12)")
     parser.add_argument("--lockstep-wait-s", type=float, default=2.0,
                         help="lockstep: wait this long for a cycle's four corners")
+    parser.add_argument("--silent-after", type=int, default=5, metavar="N",
+                        help="a camera that sent nothing for N cycles is reported silent and "
+                             "no longer waited for (default 5)")
     parser.add_argument("--recording", default=None,
                         help="recording name to write into trained models (informative)")
     add_config_argument(parser)
@@ -96,7 +112,7 @@ class FusionServo:
     """The service's wiring around :class:`FusionCore` (one thread runs :meth:`run`)."""
 
     def __init__(self, bus: Bus, core: FusionCore, model_path: Path, *, budget_s: float,
-                 lockstep_wait_s: float, recording: str | None) -> None:
+                 lockstep_wait_s: float, recording: str | None, silent_after: int = 5) -> None:
         self.bus, self.core, self.model_path = bus, core, model_path
         self.budget_s, self.lockstep_wait_s, self.recording = budget_s, lockstep_wait_s, recording
         self.events: queue.SimpleQueue = queue.SimpleQueue()
@@ -110,8 +126,12 @@ class FusionServo:
         self.cycle: _Cycle | None = None
         self.last_phase = ""
         self.late_answers = 0
+        self.states = StateFilter()
+        self.watchdog = CameraWatchdog(silent_after=silent_after)
+        self.arrived: dict[int, set[int]] = {}
+        self.refused_corners = 0
         bus.subscribe(RobotState.KEY, RobotState, lambda m, _k: self.events.put(m))
-        bus.subscribe("camera/*/corner", CameraCorner, lambda m, _k: self.events.put(m))
+        bus.subscribe("camera/*/corner", CameraCorner, lambda m, k: self.events.put((m, k)))
         bus.queryable("servo/command", self.on_command)
 
     # -- commands (Zenoh thread: only hand over and wait briefly for the loop's answer) ------
@@ -143,7 +163,11 @@ class FusionServo:
                 "clamped": c.clamped, "missing_corners": c.missing_corners,
                 "late_answers": self.late_answers, "bus_rejects": sum(self.bus.rejects.values()),
                 "stale_corners": self.grouper.counters.stale,
-                "trainings": c.trainings, "trainings_failed": c.trainings_failed}
+                "duplicate_corners": self.grouper.counters.duplicate,
+                "refused_corners": self.refused_corners, "refused_states": self.states.refused,
+                "state_resyncs": self.states.resyncs,
+                "trainings": c.trainings, "trainings_failed": c.trainings_failed,
+                **self.watchdog.counters()}
 
     def _apply_commands(self) -> None:
         while True:
@@ -165,11 +189,24 @@ class FusionServo:
             except queue.Empty:
                 event = None
             if isinstance(event, RobotState):
-                self._new_state(event)
-            elif isinstance(event, CameraCorner):
-                self.grouper.add(event.camera, event.ipoc, event.x, event.y, event.valid,
-                                 event.reason)
+                if self.states.accept(event.ipoc, event.seq):
+                    self._new_state(event)
+            elif event is not None:
+                self._new_corner(*event)
             self._maybe_answer()
+
+    def _new_corner(self, corner: CameraCorner, key: str) -> None:
+        """Group a corner (and hear its camera) unless its key or IPOC gives it away."""
+        newest = self.states.last[0] if self.states.last is not None else None
+        wrong_key = self.bus.suffix(key) != CameraCorner.key_for(camera=corner.camera)
+        if wrong_key or (newest is not None and corner.ipoc > newest + CORNER_AHEAD_CYCLES):
+            self.refused_corners += 1
+            return
+        if newest is None or corner.ipoc > newest - CORNER_HEARD_CYCLES:
+            self.watchdog.heard(corner.camera, corner.ipoc, corner.seq)
+        if self.grouper.add(corner.camera, corner.ipoc, corner.x, corner.y, corner.valid,
+                            corner.reason):
+            self.arrived.setdefault(corner.ipoc, set()).add(corner.camera)
 
     def _new_state(self, state: RobotState) -> None:
         if self.cycle is not None:  # a new state before we answered the last: answer now
@@ -182,7 +219,8 @@ class FusionServo:
         cycle = self.cycle
         if cycle is None:
             return
-        if self.grouper.is_complete(cycle.state.ipoc) or time.monotonic() >= cycle.deadline:
+        came = self.arrived.get(cycle.state.ipoc, set())
+        if set(self.watchdog.awaited()) <= came or time.monotonic() >= cycle.deadline:
             self._answer()
 
     def _answer(self) -> None:
@@ -190,6 +228,8 @@ class FusionServo:
         assert cycle is not None
         s = cycle.state
         group = self.grouper.take(s.ipoc)
+        self.watchdog.close(self.arrived.pop(s.ipoc, set()))
+        self.arrived = {i: cams for i, cams in self.arrived.items() if i > s.ipoc}
         out = self.core.cycle(s.ipoc, group.features_px, len(group.missing), np.array(s.rist),
                               np.array(s.rsol), s.status == "running")
         self.correction.put(RobotCorrection(ipoc=s.ipoc, rkorr=tuple(map(float,
@@ -200,8 +240,9 @@ class FusionServo:
 
     def _publish(self, out: CycleOutput) -> None:
         residual = out.residual_px if np.isfinite(out.residual_px) else float("nan")
+        detail = "; ".join(d for d in (self.watchdog.describe(), out.detail) if d)
         self.status.put(ServoStatus(ipoc=out.ipoc, mode=out.mode, residual=residual,
-                                    counters=self.counters(), detail=out.detail[:200]))
+                                    counters=self.counters(), detail=detail[:200]))
         for s in out.samples:
             self.sample_pub.put(TrainSample(dof=s.dof, index=s.index, r=float(s.r),
                                             features=tuple(map(float, s.features)),
@@ -235,6 +276,8 @@ class FusionServo:
 def run(args: argparse.Namespace) -> int:
     """Run the fusion-servo until SIGINT/SIGTERM."""
     setup_logging(args.log_level)
+    if args.silent_after < 1:
+        raise UserError(f"--silent-after {args.silent_after}: must be at least 1 cycle")
     cfg = load_cell_config(args.config)
     model_path = model_path_for(cfg, args.model)
     try:
@@ -244,7 +287,8 @@ def run(args: argparse.Namespace) -> int:
     stop = install_signal_handlers()
     with Bus(args.cell, "fusion-servo", bus_config_from_args(args)) as bus:
         service = FusionServo(bus, core, model_path, budget_s=args.answer_budget_ms / 1000.0,
-                              lockstep_wait_s=args.lockstep_wait_s, recording=args.recording)
+                              lockstep_wait_s=args.lockstep_wait_s, recording=args.recording,
+                              silent_after=args.silent_after)
         log.info("fusion-servo: task %s, model %s", cfg.task.name,
                  model_path if core.model else "none yet (train first)")
         service.run(stop)
