@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))  # run as a script: make `tests` importable
 
 from common.bus import Bus, BusConfig  # noqa: E402
-from common.krc.rsi import RobPacket, format_rob, parse_sen  # noqa: E402
+from common.krc.rsi import RobPacket, SenPacket, format_rob, parse_sen  # noqa: E402
 from common.messages import Command, RobotCorrection  # noqa: E402
 from services.cellrun import CellRun, CellSpec, stop_process_group  # noqa: E402
 from tests.benchmarks.report import markdown_table, write_section  # noqa: E402
@@ -79,6 +79,20 @@ def warm_up(sock: socket.socket, rsi: tuple[str, int]) -> int:
     raise RuntimeError("the adapter never answered")
 
 
+def answer_for(sock: socket.socket, ipoc: int) -> SenPacket | None:
+    """The answer to ``ipoc`` (older, late answers are skipped), or None after 100 ms."""
+    deadline = time.monotonic() + 0.1
+    while (remaining := deadline - time.monotonic()) > 0:
+        sock.settimeout(remaining)
+        try:
+            answer = parse_sen(sock.recvfrom(4096)[0])
+        except TimeoutError:
+            return None
+        if answer.ipoc == ipoc:
+            return answer
+    return None
+
+
 def answer_time(cycles: int) -> dict:
     """Part 1: the adapter against this script as the controller."""
     cell, endpoint = "b" + uuid.uuid4().hex[:8], f"tcp/127.0.0.1:{free_port()}"
@@ -108,13 +122,12 @@ def answer_time(cycles: int) -> dict:
                 data = format_rob(RobPacket(k, POSE, POSE, 0, AXES, AXES))
                 sent = time.perf_counter()
                 sock.sendto(data, rsi)
-                try:
-                    answer = parse_sen(sock.recvfrom(4096)[0])
-                except TimeoutError:
+                answer = answer_for(sock, k)
+                if answer is None:
                     missing += 1
                     continue
                 rtt_us.append((time.perf_counter() - sent) * 1e6)
-                carried += answer.ipoc == k and answer.rkorr_mm_deg[0] == round(rkorr[0], 6)
+                carried += answer.rkorr_mm_deg[0] == round(rkorr[0], 6)
             reply = bus.query("robot/command", Command(command="status"), 10.0)
     finally:
         sock.close()
@@ -195,7 +208,8 @@ def report(part1: dict, part2: dict, uptime_before: str) -> str:
         f"({n} cycles of 12 ms, {part1['packet_bytes']}-byte `<Rob>` with AIPos/ASPos)",
         markdown_table(["what", "n", "p50 us", "p99 us", "max us"], rows),
         f"Answers carrying the correction sent 4 ms ahead: {part1['carried']} of {n}; "
-        f"no answer within 100 ms: {part1['missing']}. Target p99 <= 1 ms inside the "
+        f"no answer within 100 ms (counted as missing, not in the round trips): "
+        f"{part1['missing']}. Target p99 <= 1 ms inside the "
         f"adapter: **{'met' if p99_ok else 'missed'}**.",
         "### 2. Whole cell in realtime over UDP (robot-adapter rsi-udp <-> krc-emulator)",
         markdown_table(["what", "value"], cell_rows),
