@@ -29,6 +29,7 @@ machine-friendly ``reason``: "no-edges", "one-edge", "edges-parallel", "outside-
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 
 import cv2
@@ -39,6 +40,7 @@ from common.vision.subpixel import (
     GUARD_SAMPLES,
     EdgeSamples,
     intersect_lines,
+    median_1d,
     robust_line_fit,
     sample_edge,
     tangent_at_corner,
@@ -169,12 +171,33 @@ class _Candidate:
 
 
 @dataclass(frozen=True)
-class _Refined:
+class CornerFit:
+    """The sub-pixel geometry behind a valid corner: what a tracker needs to re-measure the
+    same two edges in the next frame without searching for them again.
+
+    ``corner`` (2,) px (image coordinates of the image it was fitted in), per edge ``k``:
+    ``directions[k]`` (2,) unit ray direction away from the corner, ``normals[k]`` (2,) unit
+    normal oriented dark -> bright, ``t_range_px[k]`` the first and last sample distance from
+    the corner along the ray (the straight part, the rounded tip left out), ``rms_px[k]`` the
+    robust fit's RMS residual, ``n_points[k]`` samples used, ``edge_contrast[k]`` their median
+    grey-level step, ``outlier_share[k]`` the share of samples with Tukey weight < 0.5;
+    ``contrast`` the median step over both edges; ``polarity`` of the wedge ("dark", "bright").
+    """
+
     corner: np.ndarray
     directions: tuple[np.ndarray, np.ndarray]
+    normals: tuple[np.ndarray, np.ndarray]
+    t_range_px: tuple[tuple[float, float], tuple[float, float]]
     rms_px: tuple[float, float]
     n_points: tuple[int, int]
+    edge_contrast: tuple[float, float]
+    outlier_share: tuple[float, float]
     contrast: float
+    polarity: str = ""
+
+    def shifted(self, offset_px: np.ndarray) -> CornerFit:
+        """The same fit with the corner moved by ``offset_px`` (2,) (e.g. crop -> image)."""
+        return replace(self, corner=self.corner + np.asarray(offset_px, float))
 
 
 def _as_ray(line: Line, corner: np.ndarray, p: ExtractorParams) -> _Ray | None:
@@ -320,38 +343,55 @@ def _fit_ray(img: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray, normal: n
     return s, robust_line_fit(s.xy)
 
 
-def _refine(img: np.ndarray, cand: _Candidate, p: ExtractorParams) -> _Refined | str:
+def refine_pass(img: np.ndarray, corner: np.ndarray, directions: Sequence[np.ndarray],
+                normals: Sequence[np.ndarray], t_px: Sequence[np.ndarray], p: ExtractorParams, *,
+                find_tip: bool) -> CornerFit | str:
+    """One sub-pixel pass over both edges: sample each ray ``corner + t directions[k]`` at
+    ``t_px[k]`` across ``normals[k]`` in ``img`` (H, W) float32, fit a robust line to each and
+    intersect them (the tangents at the corner if ``edge_model`` is "quadratic").
+
+    Returns the :class:`CornerFit` (directions re-oriented away from the corner, normals
+    dark -> bright, ``t_range_px`` of the samples used, measured from ``corner``), or a reason.
+    """
+    out = [_fit_ray(img, corner, directions[k], normals[k], t_px[k], p, find_tip=find_tip)
+           for k in range(2)]
+    if out[0] is None or out[1] is None:
+        return "few-points"
+    degree = 2 if p.edge_model == "quadratic" else 1
+    (q1, e1), (q2, e2) = (tangent_at_corner(f, s.xy, corner, degree) for s, f in out)
+    new = intersect_lines(q1, e1, q2, e2)
+    if new is None:
+        return "edges-parallel"
+    dirs = tuple(f.direction if np.dot(f.direction, d) > 0 else -f.direction
+                 for (_, f), d in zip(out, directions, strict=True))
+    perps = [np.array([-d[1], d[0]]) for d in dirs]
+    norms = tuple(q if np.dot(q, n) >= 0 else -q for q, n in zip(perps, normals, strict=True))
+    return CornerFit(
+        corner=new, directions=dirs, normals=norms,
+        t_range_px=tuple((float(s.t_px[0]), float(s.t_px[-1])) for s, _ in out),
+        rms_px=tuple(f.rms_px for _, f in out), n_points=tuple(len(s.t_px) for s, _ in out),
+        edge_contrast=tuple(median_1d(s.contrast) for s, _ in out),
+        outlier_share=tuple(float(np.mean(f.weights < 0.5)) for _, f in out),
+        contrast=median_1d(np.concatenate([out[0][0].contrast, out[1][0].contrast])))
+
+
+def _refine(img: np.ndarray, cand: _Candidate, p: ExtractorParams) -> CornerFit | str:
     """Sub-pixel localisation of both rays and their intersection, in two passes: the first
     from the Hough lines finds the straight parts, the second re-samples them around the
     refined lines."""
-    corner = cand.corner
     dirs = [r.direction for r in cand.rays]
-    normals = [r.line.normal for r in cand.rays]
     t = [np.arange(_start_px(dirs[k], dirs[1 - k], p),
                    min(cand.rays[k].far_px + 2.0, p.max_ray_px)) for k in range(2)]
-    for find_tip in (True, False):
-        out = [_fit_ray(img, corner, dirs[k], normals[k], t[k], p, find_tip=find_tip)
-               for k in range(2)]
-        if out[0] is None or out[1] is None:
-            return "few-points"
-        (s1, f1), (s2, f2) = out
-        degree = 2 if p.edge_model == "quadratic" else 1
-        (q1, e1), (q2, e2) = (tangent_at_corner(f, s.xy, corner, degree)
-                              for f, s in ((f1, s1), (f2, s2)))
-        corner = intersect_lines(q1, e1, q2, e2)
-        if corner is None:
-            return "edges-parallel"
-        dirs = [f.direction if np.dot(f.direction, d) > 0 else -f.direction
-                for f, d in zip((f1, f2), dirs, strict=True)]
-        normals = [np.array([-d[1], d[0]]) * np.sign(np.dot([-d[1], d[0]], n))
-                   for d, n in zip(dirs, normals, strict=True)]
-        t = [np.arange(s.t_px[0], s.t_px[-1] + 1.0) for s in (s1, s2)]
-    contrast = float(np.median(np.concatenate([s1.contrast, s2.contrast])))
-    return _Refined(corner, (dirs[0], dirs[1]), (f1.rms_px, f2.rms_px),
-                    (len(s1.t_px), len(s2.t_px)), contrast)
+    fit = refine_pass(img, cand.corner, dirs, [r.line.normal for r in cand.rays], t, p,
+                      find_tip=True)
+    if isinstance(fit, str):
+        return fit
+    t = [np.arange(t0, t1 + 1.0) for t0, t1 in fit.t_range_px]
+    fit = refine_pass(img, fit.corner, fit.directions, fit.normals, t, p, find_tip=False)
+    return fit if isinstance(fit, str) else replace(fit, polarity=cand.polarity)
 
 
-def _quality(r: _Refined) -> float:
+def _quality(r: CornerFit) -> float:
     """Geometric mean of the contrast, residual, support and angle scores (see CornerResult)."""
     d1, d2 = r.directions
     sin_a = abs(float(d1[0] * d2[1] - d1[1] * d2[0]))
@@ -362,7 +402,25 @@ def _quality(r: _Refined) -> float:
     return float(np.prod(scores) ** 0.25)
 
 
-def _check_image(image: np.ndarray) -> np.ndarray:
+def corner_result(fit: CornerFit, window: tuple[int, int, int, int], p: ExtractorParams,
+                  search: str) -> CornerResult:
+    """The :class:`CornerResult` of ``fit`` (crop px of ``window = (x0, y0, w, h)``) in
+    full-image px; invalid if its contrast is low or its corner lies outside the window."""
+    x0, y0, w, h = window
+    diag = dict(edge_angles_deg=tuple(float(np.degrees(np.arctan2(d[1], d[0])))
+                                      for d in fit.directions),
+                residuals_px=fit.rms_px, n_points=fit.n_points, contrast=fit.contrast,
+                polarity=fit.polarity, search=search)
+    if fit.contrast < p.min_contrast:
+        return CornerResult.invalid("low-contrast", **diag)
+    if not (0 <= fit.corner[0] <= w - 1 and 0 <= fit.corner[1] <= h - 1):
+        return CornerResult.invalid("outside-window", **diag)
+    return CornerResult(x=float(fit.corner[0] + x0), y=float(fit.corner[1] + y0), valid=True,
+                        quality=_quality(fit), reason="", **diag)
+
+
+def check_image(image: np.ndarray) -> np.ndarray:
+    """``image`` as an (H, W) uint8 array of at least 16x16 px, else ValueError."""
     img = np.asarray(image)
     if img.ndim != 2 or img.dtype != np.uint8:
         raise ValueError(f"image must be a 2-D uint8 grey-level array, got shape {img.shape} "
@@ -387,39 +445,43 @@ def clip_window(window: tuple[int, int, int, int], shape_hw: tuple[int, int]) ->
 
 
 def _extract_in_window(img: np.ndarray, window: tuple[int, int, int, int],
-                       p: ExtractorParams, search: str) -> CornerResult:
-    x0, y0, w, h = clip_window(window, img.shape)
+                       p: ExtractorParams, search: str) -> tuple[CornerResult, CornerFit | None]:
+    win = clip_window(window, img.shape)
+    x0, y0, w, h = win
     crop = img[y0:y0 + h, x0:x0 + w]
     cand = find_candidate(crop, p)
     if isinstance(cand, str):
-        return CornerResult.invalid(cand, search=search)
-    ref = _refine(crop.astype(np.float32), cand, p)
-    if isinstance(ref, str):
-        return CornerResult.invalid(ref, search=search)
-    diag = dict(edge_angles_deg=tuple(float(np.degrees(np.arctan2(d[1], d[0])))
-                                      for d in ref.directions),
-                residuals_px=ref.rms_px, n_points=ref.n_points, contrast=ref.contrast,
-                polarity=cand.polarity, search=search)
-    if ref.contrast < p.min_contrast:
-        return CornerResult.invalid("low-contrast", **diag)
-    if not (0 <= ref.corner[0] <= w - 1 and 0 <= ref.corner[1] <= h - 1):
-        return CornerResult.invalid("outside-window", **diag)
-    return CornerResult(x=float(ref.corner[0] + x0), y=float(ref.corner[1] + y0), valid=True,
-                        quality=_quality(ref), reason="", **diag)
+        return CornerResult.invalid(cand, search=search), None
+    fit = _refine(crop.astype(np.float32), cand, p)
+    if isinstance(fit, str):
+        return CornerResult.invalid(fit, search=search), None
+    res = corner_result(fit, win, p, search)
+    return res, (fit.shifted((x0, y0)) if res.valid else None)
 
 
-def _extract_full(img: np.ndarray, p: ExtractorParams) -> CornerResult:
+def _extract_full(img: np.ndarray, p: ExtractorParams) -> tuple[CornerResult, CornerFit | None]:
     """Coarse pair on the reduced image, then the window path at full resolution around it."""
     f = p.full_frame_scale
     H, W = img.shape
     small = img if f == 1 else cv2.resize(img, (W // f, H // f), interpolation=cv2.INTER_AREA)
     cand = find_candidate(small, p.coarse() if f > 1 else p)
     if isinstance(cand, str):
-        return CornerResult.invalid(cand, search="full")
+        return CornerResult.invalid(cand, search="full"), None
     cx, cy = (cand.corner + 0.5) * f - 0.5
     half = p.refine_window_px // 2
     window = (int(cx) - half, int(cy) - half, p.refine_window_px, p.refine_window_px)
     return _extract_in_window(img, window, p, "full")
+
+
+def locate_corner(image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
+                  params: ExtractorParams | None = None) -> tuple[CornerResult, CornerFit | None]:
+    """:func:`extract_corner` plus the sub-pixel geometry of a valid result (full-image px),
+    None when invalid: the seed of the tracker's fast path."""
+    img = check_image(image)
+    p = params or ExtractorParams()
+    if window is None:
+        return _extract_full(img, p)
+    return _extract_in_window(img, window, p, "window")
 
 
 def extract_corner(image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
@@ -430,8 +492,4 @@ def extract_corner(image: np.ndarray, *, window: tuple[int, int, int, int] | Non
     the whole frame is searched coarse-to-fine. The result is in full-image px; see the module
     docstring for the method and the reasons of invalid results.
     """
-    img = _check_image(image)
-    p = params or ExtractorParams()
-    if window is None:
-        return _extract_full(img, p)
-    return _extract_in_window(img, window, p, "window")
+    return locate_corner(image, window=window, params=params)[0]

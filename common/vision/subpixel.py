@@ -95,7 +95,7 @@ def sample_edge(image_f32: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray,
     return EdgeSamples(xy[ok], t_px[ok], contrast[ok])
 
 
-def _median(a: np.ndarray) -> float:
+def median_1d(a: np.ndarray) -> float:
     """Median of a 1-D array (np.median costs ~20 us per call in the loop)."""
     s = np.sort(a)
     m = len(s) // 2
@@ -115,7 +115,7 @@ def robust_line_fit(xy: np.ndarray, *, iterations: int = 2, min_scale_px: float 
     for _ in range(iterations):
         c, d = fit_line_tls(xy, w)
         r = (xy - c) @ np.array([-d[1], d[0]])
-        scale = max(1.4826 * _median(np.abs(r)), min_scale_px)
+        scale = max(1.4826 * median_1d(np.abs(r)), min_scale_px)
         z = r / (tukey_c * scale)
         w = np.clip(1.0 - z * z, 0.0, None) ** 2
     c, d = fit_line_tls(xy, w)

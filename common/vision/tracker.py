@@ -1,6 +1,10 @@
 """Corner tracking: search a window around the last corner (or a prediction), fall back to the
 whole frame when lost, and refuse implausible jumps (paper section 4: the lamp "distracts the
 corner tracker"; the tracker must say so rather than follow the glare).
+
+Per frame, cheapest first: the fast path re-measures last frame's two edges around the anchor
+(:mod:`common.vision.refit`, verified against them); if it declines, the window is searched
+(edges, Hough, pair tests); if that fails too, the whole frame.
 """
 
 from __future__ import annotations
@@ -10,7 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.vision.corners import CornerResult, ExtractorParams, extract_corner
+from common.vision.corners import CornerFit, CornerResult, ExtractorParams, locate_corner
+from common.vision.refit import RefitChecks, refit_corner
 
 
 @dataclass(frozen=True)
@@ -22,12 +27,16 @@ class TrackerParams:
     the straight edges beyond it. ``max_jump_px``: a corner farther than this from the anchor is
     invalid ("jump"). ``max_misses``: after this many invalid frames in a row the tracker is
     lost and forgets its anchor (the next frame is searched whole with no jump test).
+    ``fast_path``: re-measure the last valid frame's edges first (``refit`` says when that
+    result is accepted); False searches the window every frame (the reference behaviour).
     """
 
     window_px: tuple[int, int] = (320, 320)
     max_jump_px: float = 25.0
     max_misses: int = 10
     extractor: ExtractorParams = field(default_factory=ExtractorParams)
+    fast_path: bool = True
+    refit: RefitChecks = field(default_factory=RefitChecks)
 
     def __post_init__(self) -> None:
         if len(self.window_px) != 2 or min(self.window_px) < 32:
@@ -42,8 +51,10 @@ class CornerTracker:
     """Stateful corner tracker for one camera.
 
     ``update(image, predicted_px)`` returns a :class:`CornerResult` whose ``search`` says
-    whether the window ("window") or the whole frame ("full") produced it. Counters:
-    ``n_window``, ``n_full`` (searches made), ``n_jumps`` (results rejected as jumps).
+    whether the window ("window", the fast path included) or the whole frame ("full")
+    produced it. Counters: ``n_window``, ``n_full`` (window and whole-frame attempts),
+    ``n_fast`` (window results the fast path gave), ``n_jumps`` (results rejected as jumps);
+    ``fast_declined`` counts the fast path's reasons for handing over to the search.
     """
 
     def __init__(self, params: TrackerParams | None = None) -> None:
@@ -53,6 +64,10 @@ class CornerTracker:
         self.n_window = 0
         self.n_full = 0
         self.n_jumps = 0
+        self.n_fast = 0
+        self.fast_declined: dict[str, int] = {}
+        self._seed: CornerFit | None = None  # last valid frame's fit
+        self._reference: CornerFit | None = None  # the last search's fit
 
     @property
     def lost(self) -> bool:
@@ -63,10 +78,26 @@ class CornerTracker:
         """Forget the last corner (the next update searches the whole frame)."""
         self.last_valid_px = None
         self.misses = 0
+        self._seed = self._reference = None
 
     def _window(self, anchor_px: np.ndarray) -> tuple[int, int, int, int]:
         w, h = self.params.window_px
         return (round(anchor_px[0] - w / 2), round(anchor_px[1] - h / 2), w, h)
+
+    def _fast(self, image: np.ndarray, anchor: np.ndarray) -> CornerResult | None:
+        """The fast path's result, or None (counted by reason) when it declines."""
+        prm = self.params
+        try:
+            out = refit_corner(image, self._window(anchor), self._seed, anchor, prm.extractor,
+                               prm.refit, reference=self._reference)
+        except ValueError:  # the window fell off the image
+            out = "outside-window"
+        if isinstance(out, str):
+            self.fast_declined[out] = self.fast_declined.get(out, 0) + 1
+            return None
+        self.n_fast += 1
+        res, self._seed = out
+        return res
 
     def _search(self, image: np.ndarray, anchor: np.ndarray | None) -> CornerResult:
         ex = self.params.extractor
@@ -74,14 +105,21 @@ class CornerTracker:
             H, W = image.shape[:2]
             if -W < anchor[0] < 2 * W and -H < anchor[1] < 2 * H:
                 self.n_window += 1
+                if self.params.fast_path and self._seed is not None:
+                    res = self._fast(image, anchor)
+                    if res is not None:
+                        return res
                 try:
-                    res = extract_corner(image, window=self._window(anchor), params=ex)
+                    res, fit = locate_corner(image, window=self._window(anchor), params=ex)
                 except ValueError:  # the window fell off the image: search it whole
-                    res = CornerResult.invalid("outside-window")
+                    res, fit = CornerResult.invalid("outside-window"), None
                 if res.valid:
+                    self._seed = self._reference = fit
                     return res
         self.n_full += 1
-        return extract_corner(image, params=ex)
+        res, fit = locate_corner(image, params=ex)
+        self._seed = self._reference = fit
+        return res
 
     def update(self, image: np.ndarray, predicted_px: np.ndarray | None = None) -> CornerResult:
         """Track the corner in ``image`` (H, W) uint8; ``predicted_px`` (2,) optional px."""
@@ -94,6 +132,7 @@ class CornerTracker:
             if jump > self.params.max_jump_px:
                 self.n_jumps += 1
                 res = CornerResult.invalid("jump", search=res.search)
+                self._seed = self._reference = None
         if res.valid:
             self.last_valid_px = res.corner_px
             self.misses = 0
