@@ -159,6 +159,7 @@ def whole_cell(cycles: int) -> dict:
                 cell.watch.wait_cycles(cycles, cycles * CYCLE_S * 3 + 60.0, allow_stop=True)
                 elapsed_s = time.monotonic() - t_start
                 last = cell.watch.last_state
+                stops = [i for i, st in cell.watch.states.items() if st.status == "stopped"]
                 status = cell.ask("robot", "status").data
                 load = os.getloadavg()
             finally:
@@ -166,7 +167,8 @@ def whole_cell(cycles: int) -> dict:
         text = log_path.read_text()
     skipped = re.search(r"skipped (\d+)", text)
     counters = re.search(r"KrcCounters\(([^)]*)\)", text)
-    return {"first": first, "last": last, "status": status, "elapsed_s": elapsed_s,
+    return {"first": first, "last": last, "first_stop": min(stops, default=None),
+            "status": status, "elapsed_s": elapsed_s,
             "skipped": int(skipped.group(1)) if skipped else None,
             "emulator_counters": counters.group(1) if counters else "(not logged)",
             "load": load}
@@ -193,6 +195,8 @@ def report(part1: dict, part2: dict, uptime_before: str) -> str:
         ["adapter: dropped packets", part2["status"].get("dropped", "-")],
         ["controller: Delay at the end (late answers since enable)", last.delay],
         ["controller: status at the end", f"{last.status} {last.stop_reason}".strip()],
+        ["first stopped cycle (cycles into the run)",
+         "-" if part2["first_stop"] is None else part2["first_stop"] - part2["first"]],
         ["controller: counters at exit", part2["emulator_counters"]],
         ["controller: skipped cycle slots", part2["skipped"]],
         ["adapter: packet in -> answer out p50 / p99 / max (us)",
