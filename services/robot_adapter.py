@@ -10,6 +10,15 @@ in, and closes the cycle at its deadline. Two modes of time (ARCHITECTURE.md):
   reply for the current ipoc arrived, or, when ``--lockstep-timeout`` of wall-clock time passed
   without one, the cycle counts as late. Same seed and same replies give the same states.
 
+Backends (``--backend``): ``emulated`` (above: the controller in this process) or ``rsi-udp``
+(:class:`RsiAdapter`): the sensor side of KUKA Ethernet RSI XML for a real controller or
+``ibvs krc-emulator``: each ``<Rob>`` on ``--rsi-listen`` becomes ``robot/state`` (ipoc from
+IPOC, rist/rsol/delay from RIst/RSol/Delay, stopped with the reason of ``<Stop Reason>``), and
+is answered to its sender with that ipoc's ``robot/correction``, or zero (counted late) after
+``--rsi-reply-ms`` (lockstep: ``--lockstep-timeout``). Bad packets are dropped unanswered and
+counted (common.krc.rsi); only ``status`` is served on ``robot/command`` (the controller
+decides enable/stop). Same ``robot/state`` contract: the servo cannot tell them apart.
+
 Commands (a Zenoh get on ``ibvs/<cell>/robot/command`` with a ``Command`` payload):
 ``enable`` (re-enable after a stop), ``start`` (sensor-guided motion on), ``stop`` (args
 ``reason``), ``status`` (state, counters, timing). SIGINT/SIGTERM publish a last ``stopped``
