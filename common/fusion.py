@@ -256,7 +256,8 @@ class CameraWatchdog:
     or never (ZENOH_MCAP.md); the 12 ms loop needs its own watchdog. A camera that sent no
     corner for ``silent_after`` closed cycles in a row is *silent*: the servo stops waiting
     for it (it answers on the others) until it is heard again. ``restarts`` counts a worker's
-    ``seq`` going back (a restarted process), ``seq_gaps`` the corners lost on the way.
+    ``seq`` going back (a restarted process), ``seq_gaps`` the corners lost on the way (a
+    jump of more than ``max_gap`` is not loss but a foreign or injected message).
     Pure: cycles are the clock.
     """
 
@@ -265,6 +266,7 @@ class CameraWatchdog:
     last_ipoc: dict[int, int] = field(default_factory=dict)
     last_seq: dict[int, int] = field(default_factory=dict)
     silent_cycles: dict[int, int] = field(default_factory=dict)
+    max_gap: int = 1000
     restarts: int = 0
     seq_gaps: int = 0
 
@@ -273,7 +275,7 @@ class CameraWatchdog:
         last = self.last_seq.get(camera)
         if last is not None and seq <= last:
             self.restarts += 1
-        elif last is not None and seq > last + 1:
+        elif last is not None and last + 1 < seq <= last + self.max_gap:
             self.seq_gaps += seq - last - 1
         self.last_seq[camera] = seq
         self.last_ipoc[camera] = max(ipoc, self.last_ipoc.get(camera, ipoc))
