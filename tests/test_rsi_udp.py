@@ -203,7 +203,7 @@ class Sensor:
     """A UDP socket playing the sensor side for ``ibvs krc-emulator``."""
 
     def __init__(self, *flags: str) -> None:
-        self.sock = udp()
+        self.sock = udp(timeout_s=20.0)  # bounds a failure only: start-up is slow under load
         self.seen: list[RobPacket] = []
         self.peer: tuple[str, int] = ("", 0)
         self.proc = start("krc-emulator", "--rsi-connect", "{}:{}".format(*self.sock.getsockname()),
