@@ -420,6 +420,8 @@ class RobotState(Message):
     clamped: int = spec(Int(), "corrections clamped to the per-cycle step limit", default=0)
     rejected: int = spec(Int(), "corrections dropped as invalid (bad payload, wrong ipoc)",
                          default=0)
+    dropped: int = spec(Int(), "packets or payloads dropped as malformed, wrong address or "
+                        "out of order, so far", default=0)
 
     def _check_consistency(self) -> None:
         if self.status == "running" and self.stop_reason:
