@@ -250,14 +250,15 @@ def _follows(last: tuple[int, int], ipoc: int, seq: int, max_jump: int) -> bool:
 @dataclass
 class CameraWatchdog:
     """Per-camera heartbeat: the last IPOC and ``seq`` heard from each camera worker and how
-    many cycles in a row it has sent nothing.
+    many cycles in a row it has sent nothing at all (a late corner still counts as heard).
 
     Liveliness sees a killed worker at once but a hung one (SIGSTOP, a GIL-bound hang) late
-    or never (ZENOH_MCAP.md); the 12 ms loop needs its own watchdog. A camera that sent no
-    corner for ``silent_after`` closed cycles in a row is *silent*: the servo stops waiting
-    for it (it answers on the others) until it is heard again. ``restarts`` counts a worker's
-    ``seq`` going back (a restarted process), ``seq_gaps`` the corners lost on the way (a
-    jump of more than ``max_gap`` is not loss but a foreign or injected message).
+    or never (ZENOH_MCAP.md); the 12 ms loop needs its own watchdog. A camera that sent
+    nothing for ``silent_after`` closed cycles in a row is *silent*: once it has been heard,
+    the servo stops waiting for it (it answers on the others) until it is heard again.
+    ``restarts`` counts a worker's ``seq`` going back (a restarted process), ``seq_gaps`` the
+    corners lost on the way (a jump of more than ``max_gap`` is not loss but a foreign or
+    injected message).
     Pure: cycles are the clock.
     """
 
@@ -269,6 +270,7 @@ class CameraWatchdog:
     max_gap: int = 1000
     restarts: int = 0
     seq_gaps: int = 0
+    _heard: set[int] = field(default_factory=set)
 
     def heard(self, camera: int, ipoc: int, seq: int) -> None:
         """A corner (valid or not) came from ``camera``: it is alive."""
@@ -280,20 +282,24 @@ class CameraWatchdog:
         self.last_seq[camera] = seq
         self.last_ipoc[camera] = max(ipoc, self.last_ipoc.get(camera, ipoc))
         self.silent_cycles[camera] = 0
+        self._heard.add(camera)
 
-    def close(self, arrived: set[int]) -> None:
-        """A cycle was answered; ``arrived``: the cameras whose corner for it came."""
+    def close(self) -> None:
+        """A cycle was answered: +1 silent cycle for every camera not heard since the last."""
         for cam in self.cameras:
-            self.silent_cycles[cam] = 0 if cam in arrived else self.silent_cycles.get(cam, 0) + 1
+            heard = cam in self._heard
+            self.silent_cycles[cam] = 0 if heard else self.silent_cycles.get(cam, 0) + 1
+        self._heard.clear()
 
     def silent(self) -> tuple[int, ...]:
-        """The cameras silent for ``silent_after`` cycles or more."""
+        """The cameras silent for ``silent_after`` cycles or more (never heard included)."""
         return tuple(c for c in self.cameras if self.silent_cycles.get(c, 0) >= self.silent_after)
 
     def awaited(self) -> tuple[int, ...]:
-        """The cameras a cycle waits for (all but the silent ones)."""
+        """The cameras a cycle waits for: all but those heard once and silent since (one
+        never heard is waited for: it is starting; a slow one is heard, if late)."""
         quiet = self.silent()
-        return tuple(c for c in self.cameras if c not in quiet)
+        return tuple(c for c in self.cameras if c not in quiet or c not in self.last_seq)
 
     def describe(self) -> str:
         """E.g. ``"camera-2 silent for 14 cycles"`` ("" when none is silent)."""

@@ -203,7 +203,7 @@ class FusionServo:
             self.refused_corners += 1
             return
         if newest is None or corner.ipoc > newest - CORNER_HEARD_CYCLES:
-            self.watchdog.heard(corner.camera, corner.ipoc, corner.seq)
+            self.watchdog.heard(corner.camera, corner.ipoc, corner.seq)  # late ones too
         if self.grouper.add(corner.camera, corner.ipoc, corner.x, corner.y, corner.valid,
                             corner.reason):
             self.arrived.setdefault(corner.ipoc, set()).add(corner.camera)
@@ -228,7 +228,7 @@ class FusionServo:
         assert cycle is not None
         s = cycle.state
         group = self.grouper.take(s.ipoc)
-        self.watchdog.close(self.arrived.pop(s.ipoc, set()))
+        self.watchdog.close()
         self.arrived = {i: cams for i, cams in self.arrived.items() if i > s.ipoc}
         out = self.core.cycle(s.ipoc, group.features_px, len(group.missing), np.array(s.rist),
                               np.array(s.rsol), s.status == "running")
