@@ -11,13 +11,11 @@ in, and closes the cycle at its deadline. Two modes of time (ARCHITECTURE.md):
   without one, the cycle counts as late. Same seed and same replies give the same states.
 
 Backends (``--backend``): ``emulated`` (above: the controller in this process) or ``rsi-udp``
-(:class:`RsiAdapter`): the sensor side of KUKA Ethernet RSI XML for a real controller or
-``ibvs krc-emulator``: each ``<Rob>`` on ``--rsi-listen`` becomes ``robot/state`` (ipoc from
-IPOC, rist/rsol/delay from RIst/RSol/Delay, stopped with the reason of ``<Stop Reason>``), and
-is answered to its sender with that ipoc's ``robot/correction``, or zero (counted late) after
-``--rsi-reply-ms`` (lockstep: ``--lockstep-timeout``). Bad packets are dropped unanswered and
-counted (common.krc.rsi); only ``status`` is served on ``robot/command`` (the controller
-decides enable/stop). Same ``robot/state`` contract: the servo cannot tell them apart.
+(:mod:`services.rsi_adapter`: the sensor side of KUKA Ethernet RSI XML, for a real controller
+or ``ibvs krc-emulator``). Same ``robot/state`` contract: the servo cannot tell them apart.
+This module holds the command (flags, dispatch on ``--backend``), what both backends share
+(:class:`CorrectionInbox`, :class:`Ring`, :class:`BusSide`, the shutdown signal names) and the
+emulated backend.
 
 Commands (a Zenoh get on ``ibvs/<cell>/robot/command`` with a ``Command`` payload):
 ``enable`` (re-enable after a stop), ``start`` (sensor-guided motion on), ``stop`` (args
@@ -28,10 +26,8 @@ state with ``stop_reason = "shutdown: SIGTERM"`` (or SIGINT), close the session,
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import logging
-import math
 import os
 import signal
 import socket
@@ -43,22 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.bus import Bus, RateLimitedLog
+from common.bus import Bus
 from common.errors import ConfigError, UserError
-from common.krc import (
-    DEFAULT_START_POSE_MM_DEG,
-    KrcConfig,
-    KrcController,
-    RobotStateData,
-    next_cycle,
-)
-from common.krc.rsi import (
-    MAX_PACKET_BYTES,
-    RobPacket,
-    RobReceiver,
-    RsiPacketError,
-    RsiSensor,
-)
+from common.krc import KrcConfig, KrcController, RobotStateData, next_cycle
 from common.messages import Command, Reply, RobotCorrection, RobotState
 from services._common import (
     add_bus_arguments,
@@ -74,12 +57,18 @@ MODES = ("realtime", "lockstep")
 BACKENDS = ("emulated", "rsi-udp")
 
 
+# -- flags and config (both backends; the controller flags also serve ibvs krc-emulator) --------
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The adapter's flags plus the shared bus flags."""
     add_bus_arguments(parser)
     add_controller_arguments(parser.add_argument_group("robot-adapter"))
-    group = parser.add_argument_group("rsi-udp backend (a real KUKA controller, or "
-                                      "`ibvs krc-emulator`)")
+    add_rsi_arguments(parser.add_argument_group("rsi-udp backend (a real KUKA controller, or "
+                                                "`ibvs krc-emulator`)"))
+
+
+def add_rsi_arguments(group: argparse._ArgumentGroup) -> None:
+    """``--backend`` and the flags of the rsi-udp backend (:mod:`services.rsi_adapter`)."""
     group.add_argument("--backend", choices=BACKENDS, default="emulated",
                        help="emulated: the controller in this process; rsi-udp: be the "
                             "sensor side of KUKA Ethernet RSI XML (default emulated)")
@@ -127,6 +116,7 @@ def add_controller_arguments(group: argparse._ArgumentGroup) -> None:
                             "(1-99; needs CAP_SYS_NICE; default 0 = normal scheduling)")
 
 
+
 def parse_host_port(text: str, flag: str, *, port_optional: bool = False
                     ) -> tuple[str, int | None]:
     """``"HOST:PORT"`` (IPv4 or name; ``[v6]:PORT``) -> ``(host, port)``; ConfigError else."""
@@ -138,6 +128,14 @@ def parse_host_port(text: str, flag: str, *, port_optional: bool = False
             not port and not port_optional):
         raise ConfigError(f"{flag} {text!r}: expected HOST:PORT, e.g. 127.0.0.1:49152")
     return host, int(port) if port else None
+
+
+def resolve_host(host: str, flag: str) -> str:
+    """The IP address of ``host`` as ``recvfrom`` reports senders; UserError if unknown."""
+    try:
+        return socket.getaddrinfo(host, None, type=socket.SOCK_DGRAM)[0][4][0]
+    except OSError as exc:
+        raise UserError(f"{flag} {host}: cannot resolve ({exc})") from None
 
 
 def check_controller_args(args: argparse.Namespace, cfg: KrcConfig) -> None:
@@ -166,6 +164,9 @@ def krc_config_from_args(args: argparse.Namespace) -> KrcConfig:
                  "start_pose_mm_deg": args.start_pose}
     return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
 
+
+
+# -- shared by both backends: the reply handoff, timing stats, the bus side ---------------------
 
 class CorrectionInbox:
     """Thread-safe handoff of replies from the Zenoh thread to the cycle loop.
@@ -248,7 +249,55 @@ class Ring:
                 "max": float(held.max())}
 
 
-class Adapter:
+
+class BusSide:
+    """What both backends are on the bus: a ``robot/state`` publisher (realtime), the
+    ``robot/correction`` subscription into :attr:`inbox`, the ``robot/command`` queryable.
+
+    A subclass implements ``_on_command`` and calls :meth:`_listen` at the end of its
+    ``__init__`` (no callback may run before its fields exist).
+    """
+
+    def __init__(self, bus: Bus, mode: str, clock: Callable[[], float] = time.monotonic) -> None:
+        self.bus, self.mode, self.clock = bus, mode, clock
+        self.inbox = CorrectionInbox()
+        self._correction_key = bus.key(RobotCorrection.KEY)
+        self._pub = bus.publisher(RobotState, realtime=True)
+
+    def _listen(self) -> None:
+        self.bus.subscribe(RobotCorrection.KEY, RobotCorrection, self._on_correction)
+        self.bus.queryable(COMMAND_KEY, self._on_command)
+
+    def _on_correction(self, msg: RobotCorrection, _key: str) -> None:
+        self.inbox.put(msg.ipoc, msg.rkorr, self.clock())
+
+    def _on_command(self, cmd: Command) -> Reply:
+        raise NotImplementedError
+
+    @property
+    def bus_rejected(self) -> int:
+        """Correction payloads the bus dropped as undecodable or invalid, so far."""
+        return self.bus.rejects.get(self._correction_key, 0)
+
+    def state_message(self, **fields: object) -> RobotState:
+        """A ``robot/state`` in this adapter's mode (not sent)."""
+        return RobotState(mode=self.mode, **fields)
+
+    def send(self, msg: RobotState) -> None:
+        """Publish a state (the publisher stamps ``seq`` and ``t_ns`` now)."""
+        self._pub.put(msg)
+
+    def status_common(self, ipoc: int, status: str, stop_reason: str, active: bool,
+                      counters: object) -> dict:
+        """The ``status`` reply fields both backends give (each adds its own)."""
+        return {"mode": self.mode, "ipoc": ipoc, "status": status, "stop_reason": stop_reason,
+                "active": active, "counters": dataclasses.asdict(counters),
+                "bus_rejected": self.bus_rejected, "superseded": self.inbox.superseded}
+
+
+# -- the emulated backend: the controller in this process ---------------------------------------
+
+class Adapter(BusSide):
     """The controller on the bus: publishes states, takes replies and commands.
 
     Every call into the (not thread-safe) controller holds ``_lock``: the cycle loop on the
@@ -257,17 +306,14 @@ class Adapter:
 
     def __init__(self, bus: Bus, core: KrcController, mode: str,
                  clock: Callable[[], float] = time.monotonic) -> None:
-        self.bus, self.core, self.mode, self.clock = bus, core, mode, clock
-        self.inbox = CorrectionInbox()
+        super().__init__(bus, mode, clock)
+        self.core = core
         self.start_lag_us = Ring()  # actual minus scheduled cycle start (realtime)
         self.publish_lag_us = Ring()  # scheduled cycle start to its state sent (realtime)
         self.latency_us = Ring()  # correction t_ns -> receipt here (one-way, same host)
         self.skipped_cycles = 0
         self._lock = threading.Lock()
-        self._correction_key = bus.key(RobotCorrection.KEY)
-        self._pub = bus.publisher(RobotState, realtime=True)
-        bus.subscribe(RobotCorrection.KEY, RobotCorrection, self._on_correction)
-        bus.queryable(COMMAND_KEY, self._on_command)
+        self._listen()
 
     # -- Zenoh threads: tiny ------------------------------------------------------------------
 
@@ -300,13 +346,10 @@ class Adapter:
 
     def _status_data(self) -> dict:
         state = self.core.state()
-        return {"mode": self.mode, "ipoc": state.ipoc, "status": state.status,
-                "stop_reason": state.stop_reason, "active": state.active,
+        return {**self.status_common(state.ipoc, state.status, state.stop_reason, state.active,
+                                     state.counters),
                 "rsol": list(state.rsol_mm_deg), "rist": list(state.rist_mm_deg),
-                "counters": dataclasses.asdict(state.counters),
-                "bus_rejected": self.bus.rejects.get(self._correction_key, 0),
-                "superseded": self.inbox.superseded, "overflow": self.inbox.overflow,
-                "skipped_cycles": self.skipped_cycles,
+                "overflow": self.inbox.overflow, "skipped_cycles": self.skipped_cycles,
                 "start_lag_us": self.start_lag_us.summary(),
                 "publish_lag_us": self.publish_lag_us.summary(),
                 "latency_us": self.latency_us.summary(),
@@ -320,16 +363,12 @@ class Adapter:
             state = self.core.start_cycle(start_s)
         c = state.counters
         rejected = (c.rejected_ipoc + c.rejected_late + c.rejected_value + self.inbox.overflow
-                    + self.bus.rejects.get(self._correction_key, 0))
-        return state, RobotState(
+                    + self.bus_rejected)
+        return state, self.state_message(
             ipoc=state.ipoc, rist=state.rist_mm_deg, rsol=state.rsol_mm_deg,
             delay=state.delay, status=state.status, stop_reason=state.stop_reason,
-            mode=self.mode, active=state.active, late=c.consecutive_late, clamped=c.clamped,
-            rejected=rejected)
-
-    def send(self, msg: RobotState) -> None:
-        """Publish a prepared state (the publisher stamps ``seq`` and ``t_ns`` now)."""
-        self._pub.put(msg)
+            active=state.active, late=c.consecutive_late, clamped=c.clamped, rejected=rejected,
+            dropped=self.bus_rejected + c.rejected_ipoc)  # bad payloads, wrong ipoc
 
     def begin(self, start_s: float) -> RobotStateData:
         """Open a cycle and publish its state at once."""
@@ -355,6 +394,7 @@ class Adapter:
         if self.mode == "realtime":
             start_s = self.clock()
         self.begin(start_s)
+
 
 
 # -- the loops ----------------------------------------------------------------------------------
@@ -407,6 +447,9 @@ def run_lockstep(adapter: Adapter, stop: threading.Event, timeout_s: float) -> N
                        received_at_s=start_s if arrived else start_s + cycle_s)
 
 
+
+# -- the process: priority, signals, dispatch ---------------------------------------------------
+
 def set_realtime_priority(priority: int) -> None:
     """SCHED_FIFO for the calling thread only (Zenoh's threads keep normal scheduling).
 
@@ -436,15 +479,32 @@ def install_named_stop_handlers() -> tuple[threading.Event, list[str]]:
     return stop, names
 
 
+def shutdown_reason(signal_names: list[str], unnamed: str = "stop requested") -> str:
+    """``"shutdown: SIGTERM"`` (the last signal that came), or ``"shutdown: <unnamed>"``."""
+    return f"shutdown: {signal_names[-1] if signal_names else unnamed}"
+
+
+def open_bus(args: argparse.Namespace) -> Bus:
+    """The adapter's Zenoh session (either backend), from the bus flags."""
+    return Bus(args.cell, SERVICE, bus_config_from_args(args))
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the adapter until SIGINT/SIGTERM; 0 after a clean shutdown."""
     setup_logging(args.log_level)
     cfg = krc_config_from_args(args)
     check_controller_args(args, cfg)
     if args.backend == "rsi-udp":
-        return run_rsi_backend(args)
+        from services.rsi_adapter import run_rsi_backend  # the emulated run never needs it
+
+        return run_rsi_backend(args, cfg)
+    return run_emulated(args, cfg)
+
+
+def run_emulated(args: argparse.Namespace, cfg: KrcConfig) -> int:
+    """``--backend emulated``: the controller in this process, in ``--mode``'s time."""
     stop, signal_names = install_named_stop_handlers()
-    with Bus(args.cell, SERVICE, bus_config_from_args(args)) as bus:
+    with open_bus(args) as bus:
         adapter = Adapter(bus, KrcController(cfg), args.mode)
         log.info("robot-adapter on cell %s, %s mode, cycle %.0f ms, max late %d",
                  args.cell, args.mode, cfg.cycle_s * 1e3, cfg.max_late)
@@ -453,200 +513,6 @@ def run(args: argparse.Namespace) -> int:
             run_realtime(adapter, stop, args.spin_ms / 1e3)
         else:
             run_lockstep(adapter, stop, args.lockstep_timeout)
-        adapter.shutdown(f"shutdown: {signal_names[-1] if signal_names else 'stop requested'}")
+        adapter.shutdown(shutdown_reason(signal_names))
         log.info("robot-adapter stopped: %s", adapter.core.state().counters)
-    return 0
-
-
-# -- the rsi-udp backend: the sensor side of KUKA Ethernet RSI ----------------------------------
-
-class RsiAdapter:
-    """The sensor side of RSI on the bus: every accepted ``<Rob>`` becomes ``robot/state``
-    (same contract as the emulated backend), and is answered to its sender with the servo's
-    ``robot/correction`` for that ipoc, or zero by the reply deadline (common.krc.rsi).
-
-    ``reply_s``: how long after a packet arrived the answer goes out at the latest.
-    Counters are guarded by ``_lock`` (the loop thread writes, command handlers read).
-    """
-
-    def __init__(self, bus: Bus, sock: socket.socket, receiver: RobReceiver,
-                 sensor: RsiSensor, mode: str, reply_s: float, stop: threading.Event,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        self.bus, self.sock, self.receiver, self.sensor = bus, sock, receiver, sensor
-        self.mode, self.reply_s, self.clock = mode, reply_s, clock
-        self.inbox = CorrectionInbox()
-        self.answer_us = Ring()  # packet received -> answer sent, in this process
-        self.send_errors = 0
-        self.last_ipoc, self.last_stop_reason, self.link_up = 0, "", False
-        self.last_packet: RobPacket | None = None
-        self.last_packet_s = -math.inf
-        self.stop = stop
-        self._lock = threading.Lock()
-        self._warn = RateLimitedLog(log)
-        self._correction_key = bus.key(RobotCorrection.KEY)
-        self._pub = bus.publisher(RobotState, realtime=True)
-        bus.subscribe(RobotCorrection.KEY, RobotCorrection, self._on_correction)
-        bus.queryable(COMMAND_KEY, self._on_command)
-
-    def _on_correction(self, msg: RobotCorrection, _key: str) -> None:
-        self.inbox.put(msg.ipoc, msg.rkorr, self.clock())
-
-    def _on_command(self, cmd: Command) -> Reply:
-        if cmd.command == "status":
-            return Reply(ok=True, message="stopped" if self.last_stop_reason else "running",
-                         data=self.status_data())
-        if cmd.command in ("enable", "start", "stop"):
-            return Reply(ok=False, data=self.status_data(), message=(
-                f"{cmd.command}: the rsi-udp backend is the sensor side; the controller "
-                "decides (real KUKA: restart the RSI program, deploy/rsi/; ibvs krc-emulator: "
-                "kill -USR1 its pid to re-enable)"))
-        return Reply(ok=False, message=f"unknown command {cmd.command!r}; use status "
-                                       f"(enable, start, stop belong to the controller)")
-
-    def status_data(self) -> dict:
-        with self._lock:
-            return {"backend": "rsi-udp", "mode": self.mode, "ipoc": self.last_ipoc,
-                    "status": "stopped" if self.last_stop_reason else "running",
-                    "stop_reason": self.last_stop_reason, "active": self.sensor.active,
-                    "link_up": self.link_up, "listen": sock_address(self.sock),
-                    "accepted": self.receiver.accepted, "dropped": dict(self.receiver.dropped),
-                    "counters": dataclasses.asdict(self.sensor.counters),
-                    "stale_corrections": self.inbox.stale, "superseded": self.inbox.superseded,
-                    "bus_rejected": self.bus.rejects.get(self._correction_key, 0),
-                    "send_errors": self.send_errors, "reply_ms": self.reply_s * 1e3,
-                    "answer_us": self.answer_us.summary()}
-
-    def handle(self, data: bytes, addr: tuple[str, int], t_in_s: float) -> None:
-        """One datagram: drop it (counted), or publish its state and answer it."""
-        with self._lock:
-            try:
-                pkt = self.receiver.accept(data, addr, t_in_s)
-            except RsiPacketError as exc:
-                self._warn.warning(exc.kind, f"dropped an RSI packet from {addr[0]}:{addr[1]}: "
-                                             f"{exc}")
-                return
-            ipoc = self.sensor.cycle_of(pkt)
-            self.last_ipoc, self.last_stop_reason, self.link_up = ipoc, pkt.stop_reason, True
-            self.last_packet, self.last_packet_s = pkt, t_in_s
-        self._publish(ipoc, pkt)
-        deadline_s = t_in_s + self.reply_s
-        self.inbox.wait_for(ipoc, deadline_s - self.clock(), self.stop)
-        rkorr = self.inbox.take(ipoc, deadline_s)
-        with self._lock:
-            answer = self.sensor.answer(pkt, rkorr)
-        try:
-            self.sock.sendto(answer, addr)
-        except OSError as exc:
-            self.send_errors += 1
-            self._warn.warning("send", f"cannot answer {addr[0]}:{addr[1]}: {exc}")
-        self.answer_us.add((self.clock() - t_in_s) * 1e6)
-
-    def _publish(self, ipoc: int, pkt: RobPacket) -> None:
-        c = self.sensor.counters
-        self._pub.put(RobotState(
-            ipoc=ipoc, rist=pkt.rist_mm_deg, rsol=pkt.rsol_mm_deg, delay=pkt.delay,
-            status="stopped" if pkt.stop_reason else "running", stop_reason=pkt.stop_reason,
-            mode=self.mode, active=self.sensor.active and not pkt.stop_reason,
-            late=c.consecutive_late,
-            rejected=self.inbox.stale + self.bus.rejects.get(self._correction_key, 0)))
-
-    def publish_stopped(self, reason: str) -> None:
-        """A ``stopped`` state for the cycle after the last (link lost, shutdown); the poses
-        of the last accepted packet, or the default start pose before any."""
-        with self._lock:
-            self.link_up, self.last_stop_reason = False, reason
-            self.last_ipoc += 1
-            ipoc = self.last_ipoc
-        last = self.last_packet or RobPacket(0, DEFAULT_START_POSE_MM_DEG,
-                                             DEFAULT_START_POSE_MM_DEG, 0)
-        self._publish(ipoc, dataclasses.replace(last, stop_reason=reason))
-
-
-
-def serve_rsi(adapter: RsiAdapter, link_timeout_s: float) -> None:
-    """Receive and answer ``<Rob>`` packets until ``adapter.stop``; when none was accepted
-    for ``link_timeout_s`` after the link was up, publish one ``stopped`` state."""
-    adapter.sock.settimeout(min(0.05, link_timeout_s / 4))
-    while not adapter.stop.is_set():
-        try:
-            data, addr = adapter.sock.recvfrom(MAX_PACKET_BYTES + 1)  # +1: oversize shows
-        except TimeoutError:
-            data = b""
-        except OSError as exc:  # e.g. an ICMP error of an earlier answer: keep serving
-            adapter.send_errors += 1
-            log.debug("recvfrom: %s", exc)
-            data = b""
-        if data:
-            adapter.handle(data, addr[:2], adapter.clock())
-        if adapter.link_up and adapter.clock() - adapter.last_packet_s > link_timeout_s:
-            adapter.publish_stopped(f"RSI link lost: no packet from the controller for "
-                                    f"{link_timeout_s:g} s")
-
-
-def open_udp(host_port: tuple[str, int | None], flag: str) -> socket.socket:
-    """A UDP socket bound to ``(host, port)``; UserError if the address cannot be bound."""
-    host, port = host_port
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_DGRAM)
-    try:
-        sock.bind((host, port or 0))
-    except OSError as exc:
-        sock.close()
-        raise UserError(f"{flag} {host}:{port}: cannot bind ({exc}); is the port in use, is "
-                        f"the address one of this host's?") from None
-    return sock
-
-
-def sock_address(sock: socket.socket) -> str:
-    """``HOST:PORT`` a socket is bound to."""
-    host, port = sock.getsockname()[:2]
-    return f"{host}:{port}"
-
-
-def resolve_host(host: str, flag: str) -> str:
-    """The IP address of ``host`` as ``recvfrom`` reports senders; UserError if unknown."""
-    try:
-        return socket.getaddrinfo(host, None, type=socket.SOCK_DGRAM)[0][4][0]
-    except OSError as exc:
-        raise UserError(f"{flag} {host}: cannot resolve ({exc})") from None
-
-
-def rsi_timing(args: argparse.Namespace, cfg: KrcConfig) -> tuple[float, float]:
-    """``(reply_s, link_timeout_s)``: realtime answers ``--rsi-reply-ms`` after a packet,
-    lockstep waits ``--lockstep-timeout``; the link timeout is at least twice that wait."""
-    if args.mode == "realtime" and not 0 < args.rsi_reply_ms < cfg.cycle_s * 1e3:
-        raise ConfigError(f"--rsi-reply-ms {args.rsi_reply_ms}: must be positive and less "
-                          f"than the {cfg.cycle_s * 1e3:g} ms cycle")
-    if not args.rsi_link_timeout > 0:
-        raise ConfigError(f"--rsi-link-timeout {args.rsi_link_timeout}: must be positive (s)")
-    reply_s = args.lockstep_timeout if args.mode == "lockstep" else args.rsi_reply_ms / 1e3
-    return reply_s, max(args.rsi_link_timeout, 2 * reply_s)
-
-
-def run_rsi_backend(args: argparse.Namespace) -> int:
-    """``--backend rsi-udp``: serve the RSI link until SIGINT/SIGTERM; 0 after a clean stop."""
-    if not args.rsi_listen:
-        raise ConfigError("--backend rsi-udp needs --rsi-listen HOST:PORT (where the "
-                          "controller sends its <Rob> packets)")
-    reply_s, link_timeout_s = rsi_timing(args, krc_config_from_args(args))
-    peer_host, peer_port = (parse_host_port(args.rsi_peer, "--rsi-peer", port_optional=True)
-                            if args.rsi_peer else (None, None))
-    if peer_host is not None:
-        peer_host = resolve_host(peer_host, "--rsi-peer")
-    try:
-        sensor = RsiSensor(args.rsi_ipoc_step)
-    except ValueError as exc:
-        raise ConfigError(f"--rsi-ipoc-step: {exc}") from None
-    receiver = RobReceiver(peer_host, peer_port, session_gap_s=link_timeout_s)
-    stop, signal_names = install_named_stop_handlers()
-    with contextlib.closing(open_udp(parse_host_port(args.rsi_listen, "--rsi-listen"),
-                                     "--rsi-listen")) as sock, \
-            Bus(args.cell, SERVICE, bus_config_from_args(args)) as bus:
-        adapter = RsiAdapter(bus, sock, receiver, sensor, args.mode, reply_s, stop)
-        log.info("robot-adapter on cell %s: rsi-udp on %s, %s mode, answer within %.1f ms",
-                 args.cell, sock_address(sock), args.mode, reply_s * 1e3)
-        set_realtime_priority(args.rt_priority)
-        serve_rsi(adapter, link_timeout_s)
-        adapter.publish_stopped(f"shutdown: {signal_names[-1] if signal_names else 'stop'}")
-        log.info("robot-adapter stopped: %s", adapter.status_data())
     return 0
