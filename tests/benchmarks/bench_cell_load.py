@@ -417,7 +417,7 @@ def _rss(u: dict | None) -> str:
     if not u:
         return "-"
     rss = u["rss_mib"]
-    return f"{rss[0]:.0f} -> {rss[-1]:.0f}"
+    return f"{rss[0]:.0f} -> {rss[-1]:.0f} (max {max(rss):.0f})"
 
 
 BODY = """Commands (the section is rendered from every run stored in the results file):
@@ -438,7 +438,9 @@ The bare Zenoh ping-pong (bench_bus's echo process, 64 B every 12 ms) runs in th
 `late` = the adapter's `late_total` over the window (no accepted correction by the 10 ms
 deadline), `skipped` = cycles the adapter did not start at all because it woke more than half a
 deadline late; `unanswered` = states the probe saw no correction for. `p99 ms` is the first
-latency column below.
+latency column below. A robot already stopped when the window opened (see the last table)
+counts no late cycles: the controller counts them only while it runs. `load` is the 1, 5 and
+15 minute load average at the end of the run (`uptime`; the machine is shared, 2 cores).
 
 Latency p50 / p99 / max in ms:
 
@@ -460,7 +462,8 @@ Camera workers: corners published in the window (of one per cycle) and CPU ms pe
 
 {frames}
 
-RSS in MiB, start of the window -> end:
+RSS in MiB, start of the window -> end (the highest sample; every 10 s, every 30 s in a
+`--minutes` run):
 
 {memory}
 
@@ -498,14 +501,17 @@ def main() -> int:
     ap.add_argument("--tag", default="", help="a note in the run's label (e.g. the revision)")
     ap.add_argument("--fresh", action="store_true", help="forget the stored runs first")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--report-only", action="store_true",
+                    help="no runs: rewrite the section from the stored results")
     args = ap.parse_args()
     if args.fresh and args.results.exists():
         args.results.unlink()
+    results = load_results(args.results)
+    runs = [] if args.report_only else args.runs
     work = Path(tempfile.mkdtemp(prefix="ibvs-bench-cell-"))
-    model = args.model or train_model(work, args.config)
+    model = args.model or (train_model(work, args.config) if runs else Path())
     cycles = round(args.minutes * 60 / CYCLE_S) if args.minutes else args.cycles
-    results: list[dict] = []
-    for name in args.runs:
+    for name in runs:
         r = measure(name, model, args.config, cycles, args.hog_core,
                     rss_every_s=30.0 if args.minutes else 10.0)
         r["minutes"], r["tag"] = args.minutes, args.tag
