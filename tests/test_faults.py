@@ -158,7 +158,8 @@ def test_hung_fusion_servo_robot_holds_and_stops_then_recovers(cell):
 def _salvage(tmp_path):
     """Read the killed recorder's ``.tmp`` file at once (before its restart reopens it)."""
     data = tmp_path.read_bytes()
-    copy = tmp_path.with_name("killed-copy.mcap.tmp")
+    copy = tmp_path.parent / "salvaged" / "killed.mcap.tmp"
+    copy.parent.mkdir(exist_ok=True)
     copy.write_bytes(data)
     return read_recording(copy)
 
@@ -189,7 +190,7 @@ def test_recorder_killed_recording_recoverable_cell_does_not_notice(cell):
                           "reopens PATH.tmp with 'wb' and truncates the killed recording; "
                           "it should move it aside or write a new name", strict=False)
 def test_restarted_recorder_keeps_the_killed_recording(cell):
-    files = sorted(p.name for p in cell.work.glob("*.mcap*") if "killed-copy" not in p.name)
+    files = sorted(p.name for p in cell.work.glob("*.mcap*"))
     assert len(files) >= 2, f"only {files}: the killed recording was overwritten"
 
 
