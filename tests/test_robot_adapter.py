@@ -8,6 +8,7 @@ and are ended by pid.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -29,10 +30,27 @@ ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 20.0
 
 
-def free_port() -> int:
-    with socket.socket() as s:
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A free TCP (or ``kind``) port on 127.0.0.1."""
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def closed_at_end(make: Callable[..., object]) -> Iterator[Callable[..., object]]:
+    """A fixture's factory: ``make(*args)``, every object made closed when the block ends."""
+    made: list = []
+
+    def factory(*args: object) -> object:
+        made.append(make(*args))
+        return made[-1]
+
+    try:
+        yield factory
+    finally:
+        for obj in made:
+            obj.close()
 
 
 class StateLog:
@@ -113,15 +131,8 @@ class AdapterProcess:
 
 @pytest.fixture
 def adapter() -> Iterator[Callable[..., AdapterProcess]]:
-    started: list[AdapterProcess] = []
-
-    def start(*flags: str) -> AdapterProcess:
-        started.append(AdapterProcess(*flags))
-        return started[-1]
-
-    yield start
-    for a in started:
-        a.close()
+    with closed_at_end(AdapterProcess) as start:
+        yield start
 
 
 def drive(a: AdapterProcess, rkorr_for: Callable[[int], list[float] | None], cycles: int
@@ -174,6 +185,7 @@ def test_lockstep_rejects_bad_payloads_and_wrong_ipoc(adapter):
     a.send(state.ipoc + 5, [1.0, 0, 0, 0, 0, 0])  # future ipoc
     after = a.log.wait(lambda s: s.ipoc >= state.ipoc + 3 and s.rejected >= 3, 10.0)
     assert after.rsol == state.rsol and after.status == "running"
+    assert after.dropped == 3  # two undecodable payloads, one correction for a wrong ipoc
     assert not after.active and after.delay == 0  # never activated by a rejected reply
 
 

@@ -21,16 +21,12 @@ import pytest
 from common.bus import Bus, BusConfig
 from common.krc.rsi import RobPacket, format_rob, format_sen, parse_rob, parse_sen
 from common.messages import Command, RobotCorrection, RobotState
+from services.cellrun import stop_process_group
+from tests.test_robot_adapter import closed_at_end, free_port
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[1]
 POSE = (1500.0, 0.0, 1300.0, 0.0, 0.0, 180.0)
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start(*args: str) -> subprocess.Popen:
@@ -39,14 +35,10 @@ def start(*args: str) -> subprocess.Popen:
 
 
 def end(proc: subprocess.Popen) -> int:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-    try:
-        return proc.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-        raise
+    """SIGTERM the process group and wait; fails if it hung and had to be killed."""
+    code = stop_process_group(proc, timeout_s=15.0)
+    assert code != -signal.SIGKILL, f"{proc.args[3]} hung after SIGTERM and was killed"
+    return code
 
 
 def udp(timeout_s: float = 3.0) -> socket.socket:
@@ -116,15 +108,8 @@ class RsiAdapterProcess:
 
 @pytest.fixture
 def rsi_adapter() -> Iterator[Callable[..., RsiAdapterProcess]]:
-    made: list[RsiAdapterProcess] = []
-
-    def make(answer: Callable[[int], tuple[float, ...] | None]) -> RsiAdapterProcess:
-        made.append(RsiAdapterProcess(answer))
-        return made[-1]
-
-    yield make
-    for a in made:
-        a.close()
+    with closed_at_end(RsiAdapterProcess) as make:
+        yield make
 
 
 def wait_for_adapter(a: RsiAdapterProcess) -> bytes:
@@ -194,6 +179,7 @@ def test_adapter_never_answers_a_bad_packet_and_counts_each_kind(rsi_adapter):
     status = a.status()
     assert status["dropped"] == {**dict.fromkeys(BAD_PACKETS, 1), "unexpected_address": 1}
     assert [s.ipoc for s in a.states] == [1, 10, 11]  # no state for a dropped packet
+    assert [s.dropped for s in a.states] == [0, 0, len(BAD_PACKETS) + 1]
     assert a.proc.poll() is None
 
 
@@ -236,15 +222,8 @@ class Sensor:
 
 @pytest.fixture
 def sensor() -> Iterator[Callable[..., Sensor]]:
-    made: list[Sensor] = []
-
-    def make(*flags: str) -> Sensor:
-        made.append(Sensor(*flags))
-        return made[-1]
-
-    yield make
-    for s in made:
-        s.close()
+    with closed_at_end(Sensor) as make:
+        yield make
 
 
 ZERO = (0.0,) * 6
