@@ -64,6 +64,7 @@ def test_servo_over_udp_converges_from_the_papers_initial_error(rsi_cell):
     assert np.all(rms[:3] <= 0.05) and np.all(rms[3:] <= 0.0001), rms
     state = cell.watch.last_state
     assert state.status == "running" and state.delay == 0 and state.mode == "lockstep"
+    assert state.dropped == 0  # no packet or payload dropped on the way
     status = cell.ask("robot", "status").data
     assert status["backend"] == "rsi-udp" and status["link_up"]
     assert status["counters"]["late"] == 0 and status["dropped"] == {}
