@@ -44,8 +44,11 @@ class RefitChecks:
     contrast_seed| <= contrast_tolerance * contrast_seed``, direction within ``max_turn_deg``
     of the seed's; and the corner within ``max_shift_px`` of the anchor (the profiles reach
     ``profile_half_width_px`` across the seed's lines: farther moves are the search's job).
+    ``min_seed_points``: a reference with fewer samples on an edge (a search that only just
+    found the corner, e.g. under a reflection) does not seed the fast path at all.
     """
 
+    min_seed_points: int = 40
     min_point_ratio: float = 0.9
     max_outlier_share: float = 0.05
     rms_growth: float = 1.5
@@ -58,6 +61,9 @@ class RefitChecks:
         if not 0 < self.min_point_ratio <= 1 or not 0 <= self.max_outlier_share < 1:
             raise ValueError("RefitChecks: min_point_ratio must be in (0, 1] and "
                              "max_outlier_share in [0, 1)")
+        if self.min_seed_points < 1:
+            raise ValueError(f"RefitChecks.min_seed_points must be >= 1, got "
+                             f"{self.min_seed_points}")
         for name in ("rms_growth", "rms_slack_px", "contrast_tolerance", "max_turn_deg",
                      "max_shift_px"):
             if not getattr(self, name) > 0:
@@ -121,9 +127,12 @@ def refit_corner(image: np.ndarray, window: tuple[int, int, int, int], seed: Cor
 
     Returns the valid result (``search`` "window") and its fit in full-image px, or the reason
     the fast path declines ("few-points", "moved", "points-lost", "outliers", "residual",
-    "contrast", "turned", or an extractor reason): the caller then searches the window.
+    "contrast", "turned", "weak-seed", or an extractor reason): the caller then searches the
+    window.
     """
     ref = seed if reference is None else reference
+    if min(ref.n_points) < checks.min_seed_points:
+        return "weak-seed"
     img = check_image(image)
     win = clip_window(window, img.shape)
     x0, y0, w, h = win
