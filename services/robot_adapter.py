@@ -447,7 +447,6 @@ def run_lockstep(adapter: Adapter, stop: threading.Event, timeout_s: float) -> N
                        received_at_s=start_s if arrived else start_s + cycle_s)
 
 
-
 # -- the process: priority, signals, dispatch ---------------------------------------------------
 
 def set_realtime_priority(priority: int) -> None:
