@@ -57,8 +57,10 @@ class CellSpec:
     record: Path | None = None
     model: Path | None = None
     disturb: bool = True
-    services: tuple[str, ...] = ("robot-adapter", "sim-world", "fusion-servo", *CAMERAS,
-                                 "recorder")
+    services: tuple[str, ...] = ("recorder", "robot-adapter", "sim-world", "fusion-servo",
+                                 *CAMERAS)
+    """Started in this order and stopped in the reverse one: the recorder first and last, so it
+    sees every publisher's first and last messages."""
     extra_args: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     def argv(self, name: str, work: Path) -> list[str]:

@@ -106,6 +106,16 @@ def peek_stamp(data: bytes) -> tuple[int, int] | None:
 # One MCAP file.
 
 
+def unused_path(path: Path) -> Path:
+    """``path``, or ``NAME-1.mcap``, ``NAME-2.mcap``, ... : the first name for which neither the
+    file nor its ``.tmp`` exists (a restarted recorder never truncates a killed one's file)."""
+    candidate, n = path, 0
+    while candidate.exists() or candidate.with_name(candidate.name + ".tmp").exists():
+        n += 1
+        candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
+    return candidate
+
+
 class McapFile:
     """One recording file: ``path.tmp`` while open, renamed to ``path`` by :meth:`finish`."""
 
@@ -234,8 +244,12 @@ class Recorder:
         return self.finished
 
     def _open(self) -> McapFile:
-        path = self.cfg.path_for(len(self.finished))
-        path.parent.mkdir(parents=True, exist_ok=True)
+        wanted = self.cfg.path_for(len(self.finished))
+        wanted.parent.mkdir(parents=True, exist_ok=True)
+        path = unused_path(wanted)
+        if path != wanted:
+            log.warning("%s (or its .tmp) exists, e.g. from a recorder that was killed: "
+                        "recording to %s instead, nothing is overwritten", wanted, path)
         return McapFile(path, self.cfg.attachments)
 
     def _finish(self, f: McapFile) -> None:

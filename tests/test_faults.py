@@ -186,12 +186,12 @@ def test_recorder_killed_recording_recoverable_cell_does_not_notice(cell):
     assert after.ipoc > before.ipoc + 150
 
 
-@pytest.mark.xfail(reason="services/recorder.py (not ours): a restarted `record -o PATH` "
-                          "reopens PATH.tmp with 'wb' and truncates the killed recording; "
-                          "it should move it aside or write a new name", strict=False)
 def test_restarted_recorder_keeps_the_killed_recording(cell):
-    files = sorted(p.name for p in cell.work.glob("*.mcap*"))
-    assert len(files) >= 2, f"only {files}: the killed recording was overwritten"
+    killed = cell.spec.record.with_name(cell.spec.record.name + ".tmp")
+    assert killed.exists() and killed.stat().st_size > 0, "the killed recording was overwritten"
+    fresh = cell.spec.record.with_name(f"{cell.spec.record.stem}-1.mcap.tmp")
+    assert wait_until(lambda: fresh.exists() and fresh.stat().st_size > 0, 30.0), \
+        sorted(p.name for p in cell.work.glob("*.mcap*"))
 
 
 def test_sigterm_to_the_launcher_stops_everything_cleanly(cell):
@@ -202,8 +202,12 @@ def test_sigterm_to_the_launcher_stops_everything_cleanly(cell):
     assert code == 0, out[-2000:]
     for name in cell.spec.services:
         assert f"[launch] {name}: stopped (0)" in out, f"{name} did not stop cleanly:\n{out}"
-    assert not list(cell.work.glob("*.mcap.tmp")), "a recording was left unfinished"
-    with open(cell.spec.record, "rb") as f:
+    killed = cell.spec.record.with_name(cell.spec.record.name + ".tmp")  # SIGKILLed earlier
+    unfinished = set(cell.work.glob("*.mcap.tmp")) - {killed}
+    assert not unfinished, f"a recording was left unfinished: {unfinished}"
+    finished = sorted(cell.work.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+    assert finished, "no finished recording"
+    with open(finished[-1], "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary is not None and summary.statistics.message_count > 0

@@ -46,11 +46,6 @@ def test_every_message_of_every_publisher_from_seq_0_without_gaps(run):
     assert all(v == 0 for v in gaps.values()), gaps
 
 
-@pytest.mark.xfail(reason="services/cellrun.py + services/launch.py (not ours): CellSpec lists "
-                          "the recorder last and the launcher stops services in reverse start "
-                          "order, so the recorder stops first and misses every publisher's "
-                          "last messages (the adapter's final 'stopped' state included)",
-                   strict=False)
 def test_recorder_counts_match_the_publishers_counts(run):
     by_key, meta, tap, _cell = run
     counts = {k.split("/", 2)[2]: v for k, v in json.loads(meta["counts"]).items()}
