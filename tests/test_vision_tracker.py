@@ -1,10 +1,12 @@
-"""CornerTracker: window search around the anchor, full-frame fallback, jump rejection, lost."""
+"""CornerTracker: window search around the anchor, full-frame fallback, jump rejection, lost,
+and the fast path (re-measuring last frame's edges) with its fallback to the search."""
 
 import numpy as np
 import pytest
 
 from common.vision import CornerTracker, TrackerParams
-from tests.vision_fixture import corner_image, finish
+from common.vision.refit import RefitChecks
+from tests.vision_fixture import add_streaks, corner_image, finish
 
 SHAPE = (400, 480)  # big enough for a 160x160 window to miss the corner
 
@@ -66,3 +68,54 @@ def test_bad_prediction_raises():
         _tracker().update(_frame((200.4, 150.7)), predicted_px=np.array([np.nan, 1.0]))
     with pytest.raises(ValueError, match="window_px"):
         TrackerParams(window_px=(8, 8))
+
+
+LOOSE = RefitChecks(min_seed_points=20)  # the 160x160 window holds only ~37 px of one edge
+
+
+def test_fast_path_re_measures_the_edges_and_matches_the_search():
+    fast, slow = _tracker(refit=LOOSE), _tracker(fast_path=False)
+    corners = [(200.4 + 0.7 * k, 150.7 - 0.4 * k) for k in range(6)]
+    for k, c in enumerate(corners):
+        img = _frame(c, seed=10 + k)
+        a, b = fast.update(img), slow.update(img)
+        assert a.valid and b.valid and a.search == b.search
+        assert np.hypot(a.x - c[0], a.y - c[1]) < 0.1
+        assert np.hypot(b.x - c[0], b.y - c[1]) < 0.1
+    assert fast.n_fast == 5 and slow.n_fast == 0  # every frame after the first
+    assert (fast.n_window, fast.n_full) == (slow.n_window, slow.n_full) == (5, 1)
+
+
+def test_fast_path_declines_a_streak_across_an_edge_and_the_search_takes_over():
+    tr = _tracker(refit=LOOSE)
+    corner = (200.4, 150.7)
+    tr.update(_frame(corner))
+    # a bright streak across the edge at 8 deg, 40 px from the corner: profiles there overshoot
+    streaked = add_streaks(_frame(corner, seed=5), [((235, 130), (245, 185))], thickness=3)
+    res = tr.update(streaked)
+    assert tr.n_fast == 0 and sum(tr.fast_declined.values()) == 1
+    assert set(tr.fast_declined) <= {"points-lost", "outliers", "residual", "few-points"}
+    assert not (res.valid and np.hypot(res.x - corner[0], res.y - corner[1]) > 0.3)
+
+
+def test_fast_path_is_not_seeded_by_a_weak_search():
+    tr = _tracker(refit=RefitChecks(min_seed_points=200))  # more than any edge here has
+    for k in range(3):
+        res = tr.update(_frame((200.4, 150.7), seed=k))
+        assert res.valid and max(res.n_points) < 200
+    assert tr.n_fast == 0 and tr.fast_declined == {"weak-seed": 2}
+
+
+def test_fast_path_declines_a_corner_that_moved_more_than_its_reach():
+    tr = _tracker(refit=LOOSE)
+    tr.update(_frame((200.4, 150.7)))
+    res = tr.update(_frame((207.4, 150.7), seed=7))  # 7 px: beyond max_shift_px
+    assert res.valid and np.hypot(res.x - 207.4, res.y - 150.7) < 0.1
+    assert tr.n_fast == 0 and tr.n_window == 1
+
+
+def test_refit_checks_validate():
+    with pytest.raises(ValueError, match="max_shift_px"):
+        RefitChecks(max_shift_px=0.0)
+    with pytest.raises(ValueError, match="min_point_ratio"):
+        RefitChecks(min_point_ratio=1.5)
