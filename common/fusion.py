@@ -63,6 +63,7 @@ class FusionCounters:
     missing_corners: int = 0
     trainings: int = 0
     trainings_failed: int = 0
+    clock_resets: int = 0
 
 
 @dataclass
@@ -81,6 +82,7 @@ class FusionCore:
     _trainer: Trainer | None = None
     _controller: ServoController | None = None
     _robot_stopped: bool = False
+    _last_ipoc: int | None = None
 
     @property
     def training_samples(self) -> int:
@@ -117,6 +119,9 @@ class FusionCore:
         self.counters.missing_corners += int(missing)
         if not robot_running:
             return self._robot_is_stopped(ipoc)
+        if self._last_ipoc is not None and ipoc <= self._last_ipoc:
+            return self._clock_went_back(ipoc)
+        self._last_ipoc = ipoc
         if self._robot_stopped:  # running again after a stop: wait for a command
             self._robot_stopped = False
             self.mode = "idle"
@@ -125,6 +130,19 @@ class FusionCore:
         if self.mode == "servo":
             return self._servo(ipoc, features_px, rist_mm_deg, rsol_mm_deg)
         return CycleOutput(ipoc, np.zeros(6), self.mode, _residual(features_px, self.model))
+
+    def _clock_went_back(self, ipoc: int) -> CycleOutput:
+        """The robot's cycle counter did not advance (a restarted adapter or controller, or a
+        replayed stream): what was in flight no longer applies. Training is abandoned and the
+        servo holds until it is commanded again."""
+        was, self._last_ipoc = self._last_ipoc, ipoc
+        self.counters.clock_resets += 1
+        if self.mode in ("train", "servo"):
+            self._trainer, self._controller = None, None
+            self.mode = "hold"
+        return CycleOutput(ipoc, np.zeros(6), self.mode, np.nan,
+                           f"robot cycle counter went from {was} to {ipoc}: holding; "
+                           "command train or servo again")
 
     def _robot_is_stopped(self, ipoc: int) -> CycleOutput:
         if not self._robot_stopped:

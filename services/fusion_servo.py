@@ -25,6 +25,7 @@ The service never reads ground truth (``sim/*``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import queue
 import threading
@@ -126,6 +127,7 @@ class FusionServo:
         self.cycle: _Cycle | None = None
         self.last_phase = ""
         self.late_answers = 0
+        self.internal_errors = 0
         self.states = StateFilter()
         self.watchdog = CameraWatchdog(silent_after=silent_after)
         self.arrived: dict[int, set[int]] = {}
@@ -158,15 +160,13 @@ class FusionServo:
 
     def counters(self) -> dict[str, int]:
         """Every counter the status reports."""
-        c = self.core.counters
-        return {"cycles": c.cycles, "holds": c.holds, "rejected_features": c.rejected_features,
-                "clamped": c.clamped, "missing_corners": c.missing_corners,
-                "late_answers": self.late_answers, "bus_rejects": sum(self.bus.rejects.values()),
+        return {**dataclasses.asdict(self.core.counters),
+                "late_answers": self.late_answers, "internal_errors": self.internal_errors,
+                "bus_rejects": sum(self.bus.rejects.values()),
                 "stale_corners": self.grouper.counters.stale,
                 "duplicate_corners": self.grouper.counters.duplicate,
                 "refused_corners": self.refused_corners, "refused_states": self.states.refused,
                 "state_resyncs": self.states.resyncs,
-                "trainings": c.trainings, "trainings_failed": c.trainings_failed,
                 **self.watchdog.counters()}
 
     def _apply_commands(self) -> None:
@@ -230,8 +230,15 @@ class FusionServo:
         group = self.grouper.take(s.ipoc)
         self.watchdog.close()
         self.arrived = {i: cams for i, cams in self.arrived.items() if i > s.ipoc}
-        out = self.core.cycle(s.ipoc, group.features_px, len(group.missing), np.array(s.rist),
-                              np.array(s.rsol), s.status == "running")
+        try:
+            out = self.core.cycle(s.ipoc, group.features_px, len(group.missing),
+                                  np.array(s.rist), np.array(s.rsol), s.status == "running")
+        except Exception as exc:  # never crash the loop, never send anything but zero then
+            self.internal_errors += 1
+            log.exception("cycle %d failed; holding", s.ipoc)
+            self.core.mode = "hold"
+            out = CycleOutput(s.ipoc, np.zeros(6), "hold", float("nan"),
+                              f"internal error: {type(exc).__name__}: {exc}"[:200])
         self.correction.put(RobotCorrection(ipoc=s.ipoc, rkorr=tuple(map(float,
                                                                          out.rkorr_mm_deg))))
         self._publish(out)
