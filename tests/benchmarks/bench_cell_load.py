@@ -38,6 +38,7 @@ import argparse
 import json
 import math
 import os
+import shlex
 import signal
 import struct
 import subprocess
@@ -420,7 +421,9 @@ def _rss(u: dict | None) -> str:
     return f"{rss[0]:.0f} -> {rss[-1]:.0f} (max {max(rss):.0f})"
 
 
-BODY = """Commands (the section is rendered from every run stored in the results file):
+BODY = """Commands, oldest first (the section is rendered from every run stored in the results file;
+MODEL = a model trained by a first run without `--model`; each run's label names the code it
+measured):
 
 {commands}
 
@@ -515,12 +518,12 @@ def main() -> int:
         r = measure(name, model, args.config, cycles, args.hog_core,
                     rss_every_s=30.0 if args.minutes else 10.0)
         r["minutes"], r["tag"] = args.minutes, args.tag
-        r["command"] = "python " + " ".join(sys.argv)
+        r["command"] = "python " + shlex.join(sys.argv)
         print(json.dumps({k: r[k] for k in ("name", "cycles", "late", "skipped", "load",
                                             "state_to_corr_pub_us", "robot")}), flush=True)
         results = store_result(args.results, r)
     if not args.no_write:
-        commands = sorted({r["command"] for r in results})
+        commands = list(dict.fromkeys(r["command"] for r in results))
         write_section("cell-load", "The whole cell under load: the 12 ms loop (issue 7)",
                       report(results, commands), command=commands[-1])
     print(report(results, []))
