@@ -35,6 +35,12 @@ from common.messages import Command, Reply, RobotState, ServoStatus, SimTruth, T
 REPO = Path(__file__).resolve().parents[1]
 CAMERAS = ("camera-1", "camera-2", "camera-3", "camera-4")
 TARGETS = {"servo": "servo/command", "robot": "robot/command", "sim": "sim/command"}
+
+
+class RobotStoppedError(UserError):
+    """The robot stopped while the cell was being driven (the message says why)."""
+
+
 _STARTED = re.compile(r"\[launch\] (\S+): started, pid (\d+)")
 
 
@@ -158,7 +164,7 @@ class Watch:
             raise UserError(f"the robot did not reach cycle {target} within "
                             f"{timeout_s:.0f} s (at {self.ipoc}); see the service logs")
         if stopped():
-            raise UserError(self.robot_stopped())
+            raise RobotStoppedError(self.robot_stopped())
         return self.ipoc
 
 
@@ -246,7 +252,13 @@ class CellRun:
         self.watch.wait_cycles(5, 60.0)
         self.ask("servo", "train")
         assert self.bus is not None
-        result = follow_training(self.bus, timeout_s, echo=echo, abort=self.watch.robot_stopped)
+        try:
+            result = follow_training(self.bus, timeout_s, echo=echo,
+                                     abort=self.watch.robot_stopped)
+        except UserError as exc:
+            if self.watch.robot_stopped():
+                raise RobotStoppedError(str(exc)) from None
+            raise
         if result is None:
             raise UserError(f"training gave no result within {timeout_s:.0f} s")
         return result

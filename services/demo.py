@@ -18,6 +18,7 @@ import argparse
 import json
 import signal
 from collections.abc import Callable
+from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
 
@@ -29,7 +30,7 @@ from common.errors import UserError
 from common.messages import RobotState, TrainResult
 from common.pose import DOFS
 from services.cellconfig import load_cell_config
-from services.cellrun import CellRun, CellSpec, Watch
+from services.cellrun import CellRun, CellSpec, RobotStoppedError, Watch
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,6 +55,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "deploy/cell.toml spells out)")
     parser.add_argument("--no-disturb", action="store_true",
                         help="switch the lamp, sparks and reflections off")
+    parser.add_argument("--no-fallback", action="store_true",
+                        help="realtime: if this machine cannot keep the 12 ms cycle (the robot "
+                             "stops after too many late corrections), fail instead of running "
+                             "again in lockstep")
+
+
+VOLUME_MM_RAD = np.array([10.0, 10.0, 10.0, 0.0436, 0.0436, 0.0436])
+"""The trained volume with the default training plan: +-10 mm, +-2.5 deg."""
 
 
 def _raise_interrupt(_signum: int, _frame: object) -> None:
@@ -103,24 +112,38 @@ def _print_summary(s: dict, result: TrainResult, state: RobotState | None,
     print(f"recording          : {record}")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the demo; exit 0 when the servo converged."""
+def check_args(args: argparse.Namespace) -> None:
+    """Refuse what would fail later, before any process starts."""
+    err = np.asarray(args.initial_error, dtype=float)
+    if not np.isfinite(err).all():
+        raise UserError("--initial-error needs 6 finite numbers: x y z in mm, a b c in rad")
+    if np.any(np.abs(err) > VOLUME_MM_RAD):
+        shown = " ".join(f"{v:g}" for v in err)
+        raise UserError(f"--initial-error {shown} is outside the trained volume "
+                        f"(+-{VOLUME_MM_RAD[0]:g} mm, +-{VOLUME_MM_RAD[3]:g} rad); the Jacobian "
+                        "is only trained there")
+    if args.cycles < 60:
+        raise UserError("--cycles must be >= 60 (convergence is judged over 50 cycles)")
+
+
+def _record_path(args: argparse.Namespace) -> Path:
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     record = Path(args.record or Path("recordings") / f"demo-{stamp}.mcap").resolve()
+    if record.exists() or record.with_name(record.name + ".tmp").exists():
+        raise UserError(f"{record} exists: give --record a new name (nothing is overwritten)")
     try:
         record.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"cannot make the recording folder {record.parent}: {exc}") from None
-    config = None
-    if args.config is not None:
-        config = Path(args.config).resolve()
-        load_cell_config(config)  # a bad file stops here with one line, before any process
-    spec = CellSpec(lockstep=args.lockstep, seed=args.seed, estimator=args.estimator,
-                    config=config, record=record, model=record.with_suffix(".model.json"),
-                    disturb=not args.no_disturb)
-    signal.signal(signal.SIGTERM, _raise_interrupt)  # so the cell is stopped on the way out
+    return record
+
+
+def run_once(spec: CellSpec, args: argparse.Namespace) -> int:
+    """One demo run in the time mode of ``spec``; 0 when the servo converged."""
     cell = CellRun(spec)
-    print(f"starting the cell on {cell.endpoint} (logs in {cell.log_dir}) ...", flush=True)
+    mode = "lockstep (simulated time)" if spec.lockstep else "realtime (12 ms cycles)"
+    print(f"starting the cell, {mode}, on {cell.endpoint} (logs in {cell.log_dir}) ...",
+          flush=True)
     with cell:
         print("training the Jacobian (lamp and sparks on) ...", flush=True)
         result = cell.train(echo=_progress_printer())
@@ -133,7 +156,32 @@ def run(args: argparse.Namespace) -> int:
         start = cell.servo(args.initial_error, args.cycles)
         cell.ask("servo", "hold")
         end_state = cell.watch.last_state  # before the shutdown's final "stopped" state
-    print("cell stopped", flush=True)
+    print(f"cell stopped (service logs: {cell.log_dir})", flush=True)
     summary = summarize(cell.watch, start, args.cycles)
-    _print_summary(summary, result, end_state, record)
+    _print_summary(summary, result, end_state, spec.record)
     return 0 if summary["cycles_to_converge"] is not None else 1
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the demo; exit 0 when the servo converged."""
+    check_args(args)
+    record = _record_path(args)
+    config = None
+    if args.config is not None:
+        config = Path(args.config).resolve()
+        load_cell_config(config)  # a bad file stops here with one line, before any process
+    spec = CellSpec(lockstep=args.lockstep, seed=args.seed, estimator=args.estimator,
+                    config=config, record=record, model=record.with_suffix(".model.json"),
+                    disturb=not args.no_disturb)
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # so the cell is stopped on the way out
+    try:
+        return run_once(spec, args)
+    except RobotStoppedError as exc:
+        if spec.lockstep or args.no_fallback or "late" not in str(exc):
+            raise
+        print(f"\n{exc}\n-> running the demo again in lockstep (simulated time), which no "
+              "load can disturb; `--no-fallback` turns this off\n", flush=True)
+        again = replace(spec, lockstep=True, record=record.with_name(record.stem + "-lockstep"
+                                                                     + record.suffix),
+                        model=record.with_name(record.stem + "-lockstep.model.json"))
+        return run_once(again, args)
