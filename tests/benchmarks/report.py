@@ -45,13 +45,24 @@ def _git_revision() -> str:
         return "unknown"
 
 
+def portable_command() -> str:
+    """This process's command line as anyone can type it from the repository root:
+    ``python -m tests.benchmarks.NAME ARGS`` (not this machine's interpreter path)."""
+    script = Path(sys.argv[0]).resolve()
+    root = BENCHMARKS_MD.parents[1]
+    if script.suffix == ".py" and root in script.parents:
+        module = ".".join(script.relative_to(root).with_suffix("").parts)
+        return " ".join(["python -m", module, *sys.argv[1:]])
+    return " ".join(["python", *sys.argv])
+
+
 def write_section(name: str, title: str, body_md: str, command: str | None = None) -> Path:
     """Replace (or append) section ``name`` of docs/BENCHMARKS.md with ``body_md``.
 
     The section gets a heading, the command that reproduces it (default: this process's
     command line), the machine, the date and the git revision.
     """
-    command = command or "python " + " ".join(sys.argv)
+    command = command or portable_command()
     stamp = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     section = (f"<!-- BEGIN {name} -->\n## {title}\n\n"
                f"Reproduce: `{command}`\n\n"
