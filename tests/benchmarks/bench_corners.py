@@ -11,7 +11,10 @@ Run from the repository root: ``python tests/benchmarks/bench_corners.py``. Writ
 * frames without a corner (blank, noise only, a single edge, a parallel band): valid results;
 * time per frame at 1024x768: window search, whole-frame search, tracker update;
 * disturbances (lamp, sparks, reflection, occlusion, one kind per frame): share of frames with a
-  gross error (> 1 px) while claiming valid, share flagged invalid.
+  gross error (> 1 px) while claiming valid, share flagged invalid;
+* the tracker on moving sequences (clean, and episodes of each disturbance kind), with its
+  fast path (re-measuring last frame's edges) and without it (``fast_path=False``: the window
+  searched every frame, the behaviour before the fast path), on the same frames.
 """
 
 from __future__ import annotations
@@ -26,15 +29,20 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from common.sim import KINDS, SimCell, SimCellConfig, sample_disturbance
+from common.sim import KINDS, DisturbanceConfig, SimCell, SimCellConfig, sample_disturbance
 from common.sim.camera import Intrinsics
-from common.vision import CornerTracker, extract_corner
+from common.sim.disturb import Disturber
+from common.vision import CornerTracker, ExtractorParams, TrackerParams, extract_corner
 from tests.benchmarks.report import markdown_table, write_section
 
 GROSS_PX = 1.0
 WINDOW_PX = 320
 N_POSES = 12  # per polarity and camera
 N_DISTURBED = 60  # per kind and polarity
+N_SEQUENCE = 60  # frames per tracked sequence (one per polarity and camera)
+EPISODES = {"clean": {}, "lamp": {"lamp_rate": 0.05}, "sparks": {"spark_rate": 0.3},
+            "reflection": {"reflection_rate": 0.05}, "occlusion": {"occlusion_rate": 0.05}}
+MODES = {"search every frame": {"fast_path": False}, "fast path": {}}
 
 
 def _random_pose(cell: SimCell, rng: np.random.Generator) -> np.ndarray:
@@ -134,14 +142,68 @@ def _timing_rows(rng: np.random.Generator) -> list[list[object]]:
         med, p95 = _time_ms(fn, 120)
         rows.append([label, f"{med:.2f}", f"{p95:.2f}", f"<= {target:g}",
                      "yes" if med <= target else "NO"])
-    tracker = CornerTracker()
     nominal = np.asarray(cell.nominal_tool_pose_mm_deg, float)
     seq = [cell.render(camera=1, tool_pose_mm_deg=nominal + np.r_[0.05 * k, 0, 0, 0, 0, 0],
                        rng=np.random.default_rng(k)) for k in range(20)]
-    tracker.update(seq[0].image)
-    med, p95 = _time_ms(lambda: tracker.update(seq[next(it) % 20].image), 120)
-    rows.append([f"tracker update (window {tracker.n_window}, full {tracker.n_full})",
-                 f"{med:.2f}", f"{p95:.2f}", "<= 1", "yes" if med <= 1.0 else "NO"])
+    for label, over in MODES.items():
+        tracker = CornerTracker(TrackerParams(**over))
+        tracker.update(seq[0].image)
+        med, p95 = _time_ms(lambda tr=tracker: tr.update(seq[next(it) % 20].image), 240)
+        rows.append([f"tracker update, {label} (window {tracker.n_window} of which fast "
+                     f"{tracker.n_fast}, full {tracker.n_full})", f"{med:.2f}", f"{p95:.2f}",
+                     "<= 1", "yes" if med <= 1.0 else "NO"])
+    return rows
+
+
+def _sequence(kind: str, pol: str, camera: int, seed: int):
+    """``N_SEQUENCE`` frames of a tool moving smoothly (sines, +-5 mm, +-1 deg over the run,
+    up to ~3 px per frame) with ``kind``'s disturbance episodes."""
+    cell = SimCell.default(polarity=pol)
+    rng = np.random.default_rng(seed)
+    dist = Disturber(DisturbanceConfig(**EPISODES[kind]), seed=seed)
+    amp, phase = np.r_[rng.uniform(-5, 5, 3), rng.uniform(-1, 1, 3)], rng.uniform(0, 6.3, 6)
+    nominal = np.asarray(cell.nominal_tool_pose_mm_deg, float)
+    for k in range(N_SEQUENCE):
+        pose = nominal + amp * np.sin(2 * np.pi * k / N_SEQUENCE + phase)
+        yield cell.render(camera=camera, tool_pose_mm_deg=pose,
+                          rng=np.random.default_rng(seed * 1000 + k),
+                          disturbances=dist.next_frame(camera))
+
+
+def _track(frames, params: TrackerParams) -> tuple[np.ndarray, CornerTracker]:
+    """Errors (px, NaN if invalid) of a tracker fed a constant-velocity prediction, as the
+    camera worker does."""
+    tr, prev, last, errs = CornerTracker(params), None, None, []
+    for f in frames:
+        res = tr.update(f.image, None if prev is None else 2.0 * last - prev)
+        prev, last = (last, res.corner_px) if res.valid else (None, None)
+        errs.append(float(np.hypot(*(res.corner_px - f.corner_px))) if res.valid else np.nan)
+    return np.asarray(errs), tr
+
+
+def _sequence_rows() -> list[list[object]]:
+    rows = []
+    for kind in EPISODES:
+        stats = {m: [[], [], 0, 0] for m in MODES}  # clean errors, disturbed errors, fast, n
+        for pol in ("dark", "bright"):
+            for cam in (1, 2, 3, 4):
+                frames = list(_sequence(kind, pol, cam, 7 + cam + 10 * (pol == "dark")))
+                hit = np.array([bool(f.disturbances) for f in frames])
+                for mode, over in MODES.items():
+                    e, tr = _track(frames, TrackerParams(
+                        extractor=ExtractorParams(polarity=pol), **over))
+                    st = stats[mode]
+                    st[0] += list(e[~hit])
+                    st[1] += list(e[hit])
+                    st[2], st[3] = st[2] + tr.n_fast, st[3] + len(frames)
+        for mode, (clean, hit, n_fast, n) in stats.items():
+            c, d = np.asarray(clean), np.asarray(hit)
+            ok = c[np.isfinite(c)]
+            rows.append([kind, mode, n, len(d), f"{np.sqrt(np.mean(ok**2)):.3f}",
+                         f"{ok.max():.3f}", int(np.sum(~np.isfinite(c))),
+                         f"{100 * np.mean(d > GROSS_PX):.1f} %" if len(d) else "-",
+                         f"{100 * np.mean(~np.isfinite(d)):.1f} %" if len(d) else "-",
+                         f"{100 * n_fast / n:.0f} %"])
     return rows
 
 
@@ -171,6 +233,7 @@ def main() -> None:
     none = _no_corner_rows(rng)
     timing = _timing_rows(rng)
     dist = _disturbance_rows(rng)
+    seqs = _sequence_rows()
     body = "\n\n".join([
         "Accuracy on undisturbed frames (target: RMS <= 0.05 px, worst <= 0.2 px; error from "
         "the sim's true intersection of the straight edges; random tool poses within +-10 mm, "
@@ -180,8 +243,19 @@ def main() -> None:
         "The default cell's lens (k1 = -0.08) bends the straight roof edges; the extractor fits "
         "straight lines beyond the ~80 px rounding and extrapolates them to the corner, so the "
         "bending shows up as error. The distortion-free rows isolate the extractor. "
-        "(ExtractorParams(edge_model='quadratic') fits the bending instead but amplifies the "
-        "noise more than it removes: worse on these frames.)",
+        "A straight edge at distance rho (normalised) from the principal point bends with "
+        "curvature about 2 k1 rho / f ~ 1e-5 /px here; a line fitted over [a, b] px from the "
+        "corner (a ~ 70 px past the rounding, b ~ 170 px) misses the corner by about "
+        "curvature (a^2 + 4ab + b^2) / 12 ~ 0.07 px, and even a zero-length fit at a would "
+        "keep curvature a^2 / 2 ~ 0.025 px: fitting only the straightest part nearest the tip "
+        "cannot remove it, so it was not adopted. Tried and not kept: "
+        "ExtractorParams(edge_model='quadratic') (a free curvature per edge and frame: the "
+        "extrapolation over the ~70 px gap amplifies the noise more than it removes, worse on "
+        "these frames), and in the tracker a curvature averaged over 32 frames taken out of the "
+        "fast path's samples (worse in a trial on 100-frame sequences like those below: clean "
+        "RMS 0.059 vs 0.048 px, and "
+        "disturbed frames polluted the average, up to 1.6 px; the residual curvature is "
+        "dominated by what is left of the rounding at the inner end, not by the lens).",
         "Frames without a corner (target: no valid result), 1024x768:",
         markdown_table(["frame", "frames", "valid (whole frame)", "valid (window)"], none),
         "Time per frame, single thread, 1024x768 (ms):",
@@ -190,6 +264,15 @@ def main() -> None:
         f"but > {GROSS_PX:g} px from the truth):",
         markdown_table(["kind", "search", "frames", "gross & valid", "flagged invalid",
                         "valid & < 1 px"], dist),
+        f"The tracker on moving sequences ({N_SEQUENCE} frames per polarity and camera, the "
+        "tool on sines of +-5 mm and +-1 deg, a constant-velocity prediction as the camera "
+        "worker gives; episodes as the sim's Disturber draws them: lamp rate 0.05 (20-80 "
+        "frames), sparks 0.3 per frame, reflection 0.05 (5-40), occlusion 0.05 (10-60)); both "
+        "modes see the same frames. 'search every frame' is the tracker before the fast path "
+        "(`TrackerParams(fast_path=False)`). Clean = frames without a disturbance:",
+        markdown_table(["episodes", "tracker", "frames", "disturbed", "clean RMS px",
+                        "clean worst px", "clean invalid", "disturbed: gross & valid",
+                        "disturbed: invalid", "fast path used"], seqs),
         f"Benchmark wall time {time.perf_counter() - t0:.0f} s.",
     ])
     path = write_section("corners", "Corner extractor", body,
