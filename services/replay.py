@@ -9,6 +9,12 @@ fast as possible). ``--cell NAME`` moves every ``ibvs/<cell>/...`` key to ``ibvs
 Before the first message it waits (``--wait-for SERVICE``, ``--wait-s``) for the services
 that should listen, since Zenoh drops what is published before discovery completes.
 
+Safety: a replayed ``robot/correction`` whose ``ipoc`` matches a live adapter's cycle would
+move the robot. So before publishing any ``robot/*`` key, replay looks (up to
+``DISCOVERY_S``) for a ``robot-adapter`` liveliness token in the target cell and refuses if
+one is there, unless ``--force``. Replaying into a cell of its own (``--cell NAME`` nobody
+else uses) is the safe way to feed a dashboard or a recorder.
+
 Payloads are not re-stamped: ``seq`` and ``t_ns`` are the original ones, so a receiver sees
 the old run. Publishers use congestion control BLOCK, so nothing is dropped on the way.
 """
@@ -38,6 +44,13 @@ from services.recorder import RAW_ENCODING
 
 log = logging.getLogger("replay")
 RAW = zenoh.Encoding(RAW_ENCODING)
+ROBOT_SERVICE = "robot-adapter"
+ROBOT_TOPICS = "robot/*"
+DISCOVERY_S = 1.0
+"""How long replay waits for a robot-adapter's token to show up before it trusts a cell."""
+EPILOG = ("Safe use: replay into a cell name nobody else uses (e.g. --cell replay-view) to feed "
+          "a dashboard or recorder. Replaying robot/* into a cell where a robot-adapter runs "
+          "could move the robot: replay refuses that unless --force.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,8 +63,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="wait for this service's liveliness token first (repeatable)")
     parser.add_argument("--wait-s", type=float, default=5.0,
                         help="how long to wait for listeners before starting (default 5 s)")
+    parser.add_argument("--force", action="store_true",
+                        help=f"replay {ROBOT_TOPICS} even into a cell where a {ROBOT_SERVICE} "
+                             f"is running (it could move the robot)")
     add_bus_arguments(parser)
     parser.set_defaults(cell=None)  # None: keep the recorded keys
+    for action in parser._actions:  # the shared --cell help names the live cell's default
+        if action.dest == "cell":
+            action.help = ("replay into cell NAME: keys become ibvs/NAME/... (default: the "
+                           "recorded cell); a cell of its own is the safe way to feed a "
+                           "dashboard")
+    parser.epilog = EPILOG
 
 
 @dataclass(frozen=True)
@@ -90,11 +112,31 @@ def make_plan(rec: Recording, speed: float, topics: list[str] | None, cell: str 
     return Plan(items)
 
 
-def _wait_for_listeners(bus: Bus, pubs: dict, args: argparse.Namespace) -> None:
+def robot_keys(plan: Plan) -> list[str]:
+    """The plan's keys that command or impersonate the robot (suffix ``robot/*``)."""
+    return [k for k in plan.keys if fnmatch.fnmatchcase(key_suffix(k), ROBOT_TOPICS)]
+
+
+def refuse_if_robot_is_live(bus: Bus, plan: Plan, force: bool,
+                            discovery_s: float = DISCOVERY_S) -> None:
+    """Raise UserError if the plan has ``robot/*`` keys and a robot-adapter is alive in the
+    bus's cell (its token waited for up to ``discovery_s``, s); ``force`` skips the check."""
+    if force or not robot_keys(plan):
+        return
+    if bus.wait_for_alive([ROBOT_SERVICE], discovery_s):
+        raise UserError(f"a {ROBOT_SERVICE} is running in cell {bus.cell!r}: replaying "
+                        f"robot/correction could move the robot; use --cell OTHER or --topics "
+                        f"to exclude {ROBOT_TOPICS}, or --force")
+
+
+def _wait_for_services(bus: Bus, args: argparse.Namespace) -> None:
     if args.wait_for and not bus.wait_for_alive(args.wait_for, args.wait_s):
         missing = sorted(set(args.wait_for) - bus.alive())
         raise UserError(f"--wait-for: {missing} not seen within {args.wait_s:g} s on cell "
                         f"{bus.cell!r}")
+
+
+def _wait_for_subscribers(pubs: dict, args: argparse.Namespace) -> None:
     ok = poll_until(lambda: all(p.matching_status.matching for p in pubs.values()),
                     args.wait_s)
     if not ok:
@@ -104,10 +146,15 @@ def _wait_for_listeners(bus: Bus, pubs: dict, args: argparse.Namespace) -> None:
 
 
 def publish(bus: Bus, plan: Plan, args: argparse.Namespace, stop: threading.Event) -> int:
-    """Publish the plan with its timing; the number of messages sent."""
+    """Publish the plan with its timing; the number of messages sent.
+
+    Refuses (UserError, nothing published) to send ``robot/*`` into a cell with a live
+    robot-adapter unless ``args.force``."""
+    _wait_for_services(bus, args)  # discovery has had its chance before the safety check
+    refuse_if_robot_is_live(bus, plan, args.force)
     pubs = {k: bus.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
             for k in plan.keys}
-    _wait_for_listeners(bus, pubs, args)
+    _wait_for_subscribers(pubs, args)
     start, sent = time.monotonic(), 0
     for key, at_s, data, encoding in plan.items:
         delay = start + at_s - time.monotonic()

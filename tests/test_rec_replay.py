@@ -1,5 +1,6 @@
 """`ibvs replay` into a real `ibvs record` process: the replayed payloads are the recorded ones,
-byte for byte, per topic and in order."""
+byte for byte, per topic and in order; it refuses to send robot/* into a cell whose
+robot-adapter is alive."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from common.bus import Bus, BusConfig, poll_until
 from services.recorder import read_recording
 from tests.test_recorder import free_endpoint, start_recorder, stop
 
@@ -27,10 +29,11 @@ def _by_topic(path: Path) -> dict[str, list[bytes]]:
     return dict(out)
 
 
-def _replay(rec: Path, cell: str, ep: str, *extra: str) -> subprocess.CompletedProcess:
+def _replay(rec: Path, cell: str, ep: str, *extra: str, wait_for: str | None = "recorder"
+            ) -> subprocess.CompletedProcess:
+    wait = ["--wait-for", wait_for] if wait_for else []
     cmd = [sys.executable, "-m", "services.cli", "replay", str(rec), "--cell", cell,
-           "--connect", ep, "--wait-for", "recorder", "--wait-s", "15", "--log-level",
-           "warning", *extra]
+           "--connect", ep, *wait, "--wait-s", "15", "--log-level", "warning", *extra]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
 
 
@@ -66,3 +69,46 @@ def test_replay_keeps_the_timing_and_filters_topics(tmp_path):
     span_orig = (original[-1].log_time - original[0].log_time) / 1e9
     span_replay = (replayed[-1].log_time - replayed[0].log_time) / 1e9
     assert span_replay == pytest.approx(span_orig / 20, rel=0.3, abs=0.15)
+
+
+@pytest.fixture
+def live_adapter():
+    """A bus named robot-adapter in cell rp3 (its liveliness token is what replay looks for)
+    that listens on a free endpoint and notes every robot/* key it receives."""
+    ep, seen = free_endpoint(), []
+    with Bus("rp3", "robot-adapter", BusConfig(listen=(ep,))) as bus:
+        bus.subscribe_raw("robot/**", lambda s: seen.append(str(s.key_expr)))
+        yield ep, seen
+
+
+def test_replay_refuses_robot_topics_into_a_cell_with_a_live_robot_adapter(live_adapter):
+    ep, seen = live_adapter
+    done = _replay(SAMPLE, "rp3", ep, "--speed", "0", wait_for=None)
+    assert done.returncode == 2, done.stdout + done.stderr
+    err = done.stderr.strip().splitlines()
+    assert len(err) == 1 and "a robot-adapter is running in cell 'rp3'" in err[0], err
+    assert "--force" in err[0] and "--topics" in err[0]
+    assert seen == [] and "replayed" not in done.stdout
+
+
+def test_replay_into_a_live_cell_without_robot_topics_or_with_force(live_adapter):
+    ep, seen = live_adapter
+    safe = _replay(SAMPLE, "rp3", ep, "--speed", "0", "--topics", "train/*", "--wait-s", "1",
+                   wait_for="robot-adapter")
+    assert safe.returncode == 0, safe.stderr
+    assert seen == []
+    forced = _replay(SAMPLE, "rp3", ep, "--speed", "0", "--topics", "robot/correction",
+                     "--force", wait_for="robot-adapter")
+    assert forced.returncode == 0, forced.stderr
+    n = sum(m.topic.endswith("/robot/correction") for m in read_recording(SAMPLE))
+    assert poll_until(lambda: len(seen) == n, 10.0), f"{len(seen)} of {n} corrections arrived"
+    assert set(seen) == {"ibvs/rp3/robot/correction"}
+
+
+def test_replay_help_names_the_safe_way_and_force():
+    done = subprocess.run([sys.executable, "-m", "services.cli", "replay", "--help"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    text = " ".join(done.stdout.split())
+    assert done.returncode == 0
+    assert "--force" in text and "a cell name nobody else uses" in text
+    assert "default: the recorded cell" in text
