@@ -241,7 +241,7 @@ def recorded_models(rec: Recording) -> list[tuple[str, JacobianModel]]:
         if res.model_json:
             model = parse_model(res.model_json)
             if model is not None:
-                out.append((f"train/result #{i + 1} ({res.message[:60]})", model))
+                out.append((f"train/result #{i + 1}, {res.samples} samples", model))
     for att in rec.attachments:
         if att.name.endswith(".json"):
             model = parse_model(att.data.decode("utf-8", "replace"))
@@ -317,6 +317,11 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+def _number(x: float | None) -> str:
+    """A finite value in full with one decimal (1383.4, 123456.7; never 1.383e+03), else inf."""
+    return "inf" if x is None else f"{x:.1f}"
+
+
 def _time(ns: int) -> str:
     from datetime import UTC, datetime
 
@@ -336,7 +341,7 @@ def format_summary(s: dict[str, Any], show_config: bool = False) -> str:
                      f"{t['gaps']:>5} missing{extra}")
     lines += _format_phases(s["phases"]) + _format_training(s["training"])
     lines += [f"model ({m['source']}): task {m['task']!r}, method {m['method']}, degree "
-              f"{m['degree']}, condition number {m['condition_number'] or math.inf:.4g}, "
+              f"{m['degree']}, condition number {_number(m['condition_number'])}, "
               f"{m['accepted']}/48 accepted, {'usable' if m['usable'] else 'NOT usable'}"
               for m in s["models"]] or ["model: none recorded"]
     for a in s["attachments"]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import builtins
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from common.jacobian import JacobianModel, load_model
+from common.jacobian import JacobianModel
 from common.messages import CameraCorner, TrainSample
 from common.recording_analysis import (
     Phase,
@@ -26,6 +27,7 @@ from common.recording_analysis import (
     split_runs,
 )
 from services.cli import main
+from services.modelfile import load_model
 from services.recorder import read_recording
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,6 +72,19 @@ def test_inspect_json_counts_match_the_recorders_metadata(capsys):
     modes = [p["mode"] for p in s["phases"]]
     assert "train" in modes and "servo" in modes
     assert s["models"][0]["method"] == "gm" and s["models"][0]["usable"]
+
+
+def test_inspect_prints_the_models_condition_number_whole(capsys):
+    """Every "condition number N" of the text is the model's full value (the label once cut
+    the message mid-number: "condition number 13" for 1383.4)."""
+    code, text, _ = ibvs(capsys, "inspect", SAMPLE)
+    _, js, _ = ibvs(capsys, "inspect", SAMPLE, "--json")
+    assert code == 0
+    kappa = json.loads(js)["models"][0]["condition_number"]
+    printed = [float(v) for v in re.findall(r"condition number ([0-9.e+]+)", text)]
+    model_line = next(line for line in text.splitlines() if line.startswith("model ("))
+    assert len(printed) >= 2 and "condition number" in model_line
+    assert all(v == pytest.approx(kappa, abs=0.05) for v in printed), (printed, kappa)
 
 
 # ----------------------------------------------------------------------------- export
