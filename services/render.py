@@ -5,6 +5,8 @@
 
 The pose is the tool's KUKA pose in BASE (mm, deg; default the nominal pose); the car stands at
 its nominal pose. Each named disturbance is drawn once at random (seeded) near the corner.
+A pose with a non-finite value, or one that puts the camera's corner outside the image, is
+refused (nothing written).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import cv2
 import numpy as np
 
 from common.errors import UserError
-from common.sim import KINDS, SimCell, sample_disturbance
+from common.sim import KINDS, Frame, SimCell, sample_disturbance
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,6 +42,24 @@ def _disturbance_kinds(text: str) -> list[str]:
     return kinds
 
 
+def _checked_pose(pose: list[float] | None) -> list[float] | None:
+    """The ``--pose`` values, refused unless all six are finite numbers."""
+    if pose is not None and not np.all(np.isfinite(pose)):
+        raise UserError(f"--pose must be six finite numbers (mm and deg), got "
+                        f"{' '.join(f'{v:g}' for v in pose)}")
+    return pose
+
+
+def _check_corner_in_image(frame: Frame, cell: SimCell) -> None:
+    """Refuse a frame whose true corner ``(x, y)`` px lies outside the ``(w, h)`` image."""
+    (x, y), (w, h) = frame.corner_px, cell.image_size
+    if not (0 <= x < w and 0 <= y < h):
+        nominal = " ".join(f"{v:g}" for v in cell.nominal_tool_pose_mm_deg)
+        raise UserError(f"--pose: camera {frame.camera}'s corner falls at ({x:.1f}, {y:.1f}) "
+                        f"px, outside the {w}x{h} image; choose a pose nearer the nominal "
+                        f"one ({nominal})")
+
+
 def run(args: argparse.Namespace) -> int:
     """Render and write the frame; print where the true corner is."""
     if args.camera not in (1, 2, 3, 4):
@@ -51,9 +71,11 @@ def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     disturbances = [sample_disturbance(k, rng) for k in kinds]
     try:
-        frame = cell.render(args.camera, args.pose, rng=rng, disturbances=disturbances)
+        frame = cell.render(args.camera, _checked_pose(args.pose), rng=rng,
+                            disturbances=disturbances)
     except ValueError as exc:
         raise UserError(f"--pose: {exc}") from exc
+    _check_corner_in_image(frame, cell)
     try:
         ok = cv2.imwrite(args.output, frame.image)
     except cv2.error as exc:

@@ -34,9 +34,16 @@ def test_render_at_a_given_pose_moves_the_corner(tmp_path, capsys):
     (["--camera", "1", "-o", "/no/such/dir/x.png"], "cannot write"),
     (["--camera", "1", "--pose", "1500", "0", "600", "0", "0", "180", "-o", "x.png"],
      "behind"),
+    (["--camera", "1", "--pose", "nan", "0", "1300", "0", "0", "180", "-o", "x.png"],
+     "--pose must be six finite numbers"),
+    (["--camera", "2", "--pose", "1500", "0", "1300", "0", "inf", "180", "-o", "x.png"],
+     "got 1500 0 1300 0 inf 180"),
+    (["--camera", "1", "--pose", "1700", "0", "1300", "0", "0", "180", "-o", "x.png"],
+     "px, outside the 1024x768 image"),
 ])
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys, monkeypatch, args, message):
     monkeypatch.chdir(tmp_path)
     assert cli.main(["render", *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("ibvs render: error:") and message in err[0]
+    assert not (tmp_path / "x.png").exists()  # nothing written
