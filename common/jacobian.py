@@ -15,8 +15,9 @@ inverse in its first case; for m = 8 > d = 6 the SVD gives ``(J^T J)^-1 J^T`` wi
 The model predicts its own positioning precision: with independent feature noise sigma_n px,
 ``Cov(dx) = sigma_n^2 J+ J+^T``, so DOF i's standard deviation is ``sigma_n sqrt((J+ J+^T)_ii)``.
 
-Only :func:`save_model` and :func:`load_model` touch files; the JSON layout is
-``shared/design/PROTOCOL.md``'s "Jacobian model file", format ``ibvs-jacobian/1``.
+Nothing here touches files: :func:`model_json` and :func:`model_from_json` turn a model into
+the model file's text and back (``shared/design/PROTOCOL.md``'s "Jacobian model file", format
+``ibvs-jacobian/1``); :mod:`services.modelfile` reads and writes the files.
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from datetime import datetime
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -455,24 +455,19 @@ def model_json(model: JacobianModel) -> str:
     return _FLAT_LIST.sub(lambda m: "[" + re.sub(r",\s+", ", ", m.group(1)) + "]", text)
 
 
-def save_model(model: JacobianModel, path: str | Path) -> None:
-    """Write ``model`` as indented, human-readable JSON (format ibvs-jacobian/1)."""
-    Path(path).write_text(model_json(model) + "\n", encoding="utf-8")
+def model_from_json(text: str, source: str = "model file") -> JacobianModel:
+    """The model in a model file's text (inverse of :func:`model_json`).
 
-
-def load_model(path: str | Path) -> JacobianModel:
-    """Read a model file; a missing, non-JSON, wrong-format or damaged file raises UserError."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"cannot read Jacobian model {p}: {exc}") from None
+    Text that is not JSON, not format ``ibvs-jacobian/1``, or damaged (a field missing, of the
+    wrong shape, or singular values that do not match J) raises a one-line UserError that
+    starts with ``source`` (a file name, "train/result #2", ...).
+    """
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise UserError(f"{p} is not valid JSON ({exc.msg} at line {exc.lineno}); "
+        raise UserError(f"{source} is not valid JSON ({exc.msg} at line {exc.lineno}); "
                         "retrain or restore the model file") from None
     try:
         return JacobianModel.from_dict(data)
-    except UserError as exc:
-        raise UserError(f"{p}: {exc}") from None
+    except (UserError, ValueError, TypeError) as exc:
+        raise UserError(f"{source}: {' '.join(str(exc).split())}") from None

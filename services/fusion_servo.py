@@ -41,7 +41,7 @@ from common.config import CellConfig
 from common.errors import UserError
 from common.fusion import CameraWatchdog, CycleOutput, FusionCore, StateFilter
 from common.grouping import CornerGrouper
-from common.jacobian import load_model, model_json, save_model
+from common.jacobian import JacobianModel, model_json
 from common.messages import (
     CameraCorner,
     Command,
@@ -60,6 +60,7 @@ from services._common import (
     setup_logging,
 )
 from services.cellconfig import add_config_argument, load_cell_config
+from services.modelfile import load_model, save_model
 
 log = logging.getLogger("fusion-servo")
 PROGRESS_EVERY_CYCLES = 25
@@ -265,19 +266,33 @@ class FusionServo:
     def _finish_training(self) -> None:
         created = datetime.now(UTC).isoformat(timespec="seconds")
         outcome = self.core.finish_training(created=created, recording=self.recording)
-        path, text = "", ""
+        path, text, message = "", "", outcome.message
         if outcome.ok and outcome.model is not None:
-            self.model_path.parent.mkdir(parents=True, exist_ok=True)
-            save_model(outcome.model, self.model_path)
-            path, text = str(self.model_path), model_json(outcome.model)
-        log.log(logging.INFO if outcome.ok else logging.WARNING, "training: %s",
-                outcome.message)
+            path, text, message = self._save_model(outcome.model, message)
+        log.log(logging.INFO if outcome.ok and path else logging.WARNING, "training: %s",
+                message)
         self.progress_pub.put(TrainProgress(phase="done" if outcome.ok else "failed",
                                             progress=1.0, samples=outcome.samples,
-                                            detail=outcome.message[:200]))
+                                            detail=message[:200]))
         self.result_pub.put(TrainResult(ok=outcome.ok, task=self.core.task,
-                                        message=outcome.message, samples=outcome.samples,
+                                        message=message, samples=outcome.samples,
                                         model_path=path, model_json=text))
+
+    def _save_model(self, model: JacobianModel, message: str) -> tuple[str, str, str]:
+        """Save the new model: ``(model_path, model_json, message)`` for train/result.
+
+        A save that fails (full disk, no permission) does not stop the service and does not
+        undo the training: the model is valid and stays in use; ``model_path`` is empty and
+        the message warns that the file on disk (if any) is the previous model, which a
+        restart would load. The JSON still goes out, so the recorder keeps the model.
+        """
+        text = model_json(model)
+        try:
+            save_model(model, self.model_path)
+        except UserError as exc:
+            return "", text, (f"WARNING: the new model is in use but NOT SAVED: {exc}; a "
+                              f"restart loads the previous model file, if any. {message}")
+        return str(self.model_path), text, message
 
 
 def run(args: argparse.Namespace) -> int:

@@ -4,22 +4,22 @@ Only the ``train/sample`` messages are needed (any cell, ``ibvs/<cell>/train/sam
 schemas or recorder metadata): each is decoded with :meth:`TrainSample.decode`, the frames
 of every DOF become ``(r, F)`` in recorded order, and :func:`common.jacobian.build_model` fits
 J (paper section 3) with the estimator asked for. Settings not given on the command line are
-the recorded model's (method, degree, a fixed sigma), else build_model's defaults, so a plain
-``ibvs retrain`` reproduces the online fit. ``f_d`` is the median of the samples at r = 0
-(the online servo also pools its f_d frames, which are not ``train/sample`` messages), or the
-recorded model's with ``--f-d recorded``.
+the recorded model's (method, degree, a fixed sigma, f_d), else build_model's defaults, so a
+plain ``ibvs retrain`` reproduces the online fit. ``f_d`` is by default the recorded model's
+when the recording carries one (the online servo pools its f_d frames, which are not
+``train/sample`` messages, so the samples alone miss it by the extractor's noise), else the
+median of the samples at r = 0; ``--f-d samples|recorded`` chooses.
 
 A recording with several training runs is split at its ``train/result`` messages; the last
 run is used unless ``--run N``. Prints the fit report and, when the recording carries the
 model of that run (``train/result`` ``model_json``, or an attached model file), the
-difference. The model file is written atomically (temporary file + rename): on any error
-nothing is written.
+difference. The model file is written atomically (:func:`services.modelfile.save_model`):
+on any error nothing is written.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import UserError
-from common.jacobian import JacobianModel, ModelRejected, build_model, model_json
+from common.jacobian import JacobianModel, ModelRejected, build_model
 from common.messages import MessageError, TrainResult, TrainSample
 from common.recording_analysis import (
     cell_of,
@@ -45,6 +45,7 @@ from services.inspect_recording import (
     parse_model,
     recorded_models,
 )
+from services.modelfile import save_model
 
 SAMPLE_KEY, RESULT_KEY = TrainSample.KEY, TrainResult.KEY
 
@@ -63,9 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the recorded model's, else build_model's default)")
     parser.add_argument("--task", default=None,
                         help="task name of the model (default: the recorded one, else sunroof)")
-    parser.add_argument("--f-d", choices=("samples", "recorded"), default="samples",
-                        dest="f_d", help="nominal features: median of the samples at r = 0 "
-                                         "(default) or the recorded model's")
+    parser.add_argument("--f-d", choices=("samples", "recorded"), default=None,
+                        dest="f_d", help="nominal features: the recorded model's, or the "
+                                         "median of the samples at r = 0 (default: the "
+                                         "recorded model's if the recording carries one)")
     parser.add_argument("--cell", default=None,
                         help="use this cell's samples (needed when the recording has several)")
     parser.add_argument("--run", type=int, default=None, metavar="N",
@@ -134,26 +136,39 @@ def _sigma(text: str | None, old: JacobianModel | None) -> tuple[Any, str]:
     return value, f"--sigma {value:g} px^2"
 
 
+def _f_d(choice: str | None, old: JacobianModel | None) -> tuple[np.ndarray | None, str]:
+    """``(f_d for build_model, how it was chosen)``: None means the samples' median at r = 0.
+
+    By default the recorded model's f_d (px, (8,)) when it has one that is finite: the online
+    servo's f_d pools frames that are not recorded as ``train/sample``.
+    """
+    usable = old is not None and bool(np.all(np.isfinite(old.f_d)))
+    if choice == "samples" or (choice is None and not usable):
+        return None, "median of the samples at r = 0"
+    if old is None:
+        raise UserError("--f-d recorded: the recording carries no model for this run; use "
+                        "--f-d samples")
+    return np.array(old.f_d), "the recorded model's"
+
+
 def fit_settings(args: argparse.Namespace, old: JacobianModel | None) -> dict[str, Any]:
-    """build_model keyword arguments: the command line's, else the recorded model's."""
+    """build_model keyword arguments: the command line's, else the recorded model's; the
+    ``*_how`` entries say how sigma and f_d were chosen."""
     sigma, how = _sigma(args.sigma, old)
-    kw: dict[str, Any] = {"sigma": sigma, "sigma_how": how,
+    f_d, f_d_how = _f_d(args.f_d, old)
+    kw: dict[str, Any] = {"sigma": sigma, "sigma_how": how, "f_d": f_d, "f_d_how": f_d_how,
                           "method": args.estimator or (old.method if old else "gm"),
                           "task": args.task or (old.task if old else "sunroof")}
     degree = args.degree or (old.degree if old else None)
     if degree is not None:
         kw["degree"] = degree
-    if args.f_d == "recorded":
-        if old is None:
-            raise UserError("--f-d recorded: the recording carries no model for this run")
-        kw["f_d"] = np.array(old.f_d)
     return kw
 
 
 def retrain(samples: list[TrainSample], settings: dict[str, Any], recording: str,
             old: JacobianModel | None) -> JacobianModel:
     """Fit the model; a rejected fit raises UserError after printing its report."""
-    kw = {k: v for k, v in settings.items() if k != "sigma_how"}
+    kw = {k: v for k, v in settings.items() if not k.endswith("_how")}
     training = {"retrained_from": recording, "samples": len(samples)}
     if old is not None:
         training.update({k: v for k, v in old.training.items() if k != "sweeps"})
@@ -169,18 +184,6 @@ def retrain(samples: list[TrainSample], settings: dict[str, Any], recording: str
         raise UserError(str(exc)) from None
 
 
-def write_atomically(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same directory + rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise UserError(f"cannot write {path}: {exc.strerror or exc}") from None
-
-
 def run(args: argparse.Namespace) -> int:
     out = Path(args.output)
     if out.is_dir():
@@ -193,7 +196,8 @@ def run(args: argparse.Namespace) -> int:
     settings = fit_settings(args, old)
     print(f"{rec.path}: training run {n} of {runs}, {len(samples)} samples"
           + (f" ({bad} did not decode and were skipped)" if bad else "")
-          + f"; method {settings['method']}, sigma {settings['sigma_how']}")
+          + f"; method {settings['method']}, sigma {settings['sigma_how']}, "
+          f"f_d {settings['f_d_how']}")
     if bad:
         print(f"warning: {bad} train/sample payloads did not decode", file=sys.stderr)
     model = retrain(samples, settings, rec.path.name, old)
@@ -202,6 +206,6 @@ def run(args: argparse.Namespace) -> int:
         print(format_diff(diff_models(model, recorded[1]), recorded[0]))
     else:
         print("the recording carries no model of this run to compare with")
-    write_atomically(out, model_json(model) + "\n")
+    save_model(model, out)
     print(f"wrote {out}")
     return 0

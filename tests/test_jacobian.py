@@ -1,6 +1,9 @@
-"""Tests of the Jacobian model (common/jacobian.py): build, refuse, solve, save and load."""
+"""Tests of the Jacobian model (common/jacobian.py): build, refuse, solve, its JSON text; and
+its files (services/modelfile.py): save atomically, load, refuse damaged ones."""
 
+import errno
 import json
+import os
 
 import numpy as np
 import pytest
@@ -10,12 +13,12 @@ from common.jacobian import (
     FORMAT,
     ModelRejected,
     build_model,
-    load_model,
+    model_from_json,
     model_json,
-    save_model,
 )
 from common.pose import DOFS
 from common.robust import GM_C_DEFAULT, fit_line_groups
+from services.modelfile import load_model, save_model, write_atomically
 
 NOISE_PX = 0.05
 R_MM = np.arange(-10.0, 11.0)                        # the paper: 20 mm in 1 mm steps
@@ -278,6 +281,77 @@ def test_missing_or_non_json_files_raise_user_errors(tmp_path, content):
         path.write_text(content)
     with pytest.raises(UserError, match=r"m\.json"):
         load_model(path)
+
+
+def test_the_text_round_trip_needs_no_file():
+    J, f_d = true_jacobian()
+    model = build(sweeps(J, f_d))
+    back = model_from_json(model_json(model), source="train/result #1")
+    np.testing.assert_array_equal(back.J, model.J)
+    np.testing.assert_array_equal(back.f_d, model.f_d)
+    with pytest.raises(UserError, match=r"^train/result #3 is not valid JSON"):
+        model_from_json("{", source="train/result #3")
+    with pytest.raises(UserError, match=r"^attachment m\.json: not a Jacobian model file"):
+        model_from_json('{"format": "x"}', source="attachment m.json")
+
+
+def test_an_unreadable_model_file_is_a_user_error(tmp_path):
+    (tmp_path / "m.json").mkdir()
+    with pytest.raises(UserError, match=r"cannot read Jacobian model .*m\.json"):
+        load_model(tmp_path / "m.json")
+
+
+@pytest.fixture
+def old_file(tmp_path):
+    """A model file that a failed save must leave exactly as it was."""
+    J, f_d = true_jacobian()
+    path = tmp_path / "models" / "sunroof.json"
+    save_model(build(sweeps(J, f_d)), path)  # also makes the missing folder
+    return path, path.read_bytes()
+
+
+def _fsync_fails(exc: BaseException):
+    def fsync(_fd: int) -> None:
+        raise exc
+    return fsync
+
+
+def test_a_full_disk_leaves_the_old_file_and_no_temporary_file(old_file, monkeypatch):
+    path, before = old_file
+    monkeypatch.setattr(os, "fsync", _fsync_fails(OSError(errno.ENOSPC, os.strerror(
+        errno.ENOSPC))))
+    with pytest.raises(UserError) as info:
+        write_atomically(path, "half a model")
+    message = str(info.value)
+    assert message.startswith(f"cannot write {path}: No space left on device")
+    assert "\n" not in message and "old file is unchanged" in message
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in path.parent.iterdir()) == ["sunroof.json"]
+
+
+def test_an_interrupted_save_is_not_swallowed_and_leaves_the_old_file(old_file, monkeypatch):
+    path, before = old_file
+    monkeypatch.setattr(os, "fsync", _fsync_fails(KeyboardInterrupt()))
+    with pytest.raises(KeyboardInterrupt):
+        write_atomically(path, "half a model")
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in path.parent.iterdir()) == ["sunroof.json"]
+
+
+def test_a_save_where_a_folder_cannot_be_made_is_a_user_error(tmp_path):
+    (tmp_path / "blocker").write_text("a file, not a folder")
+    J, f_d = true_jacobian()
+    with pytest.raises(UserError, match=r"^cannot write .*blocker/m\.json"):
+        save_model(build(sweeps(J, f_d)), tmp_path / "blocker" / "m.json")
+
+
+def test_a_save_replaces_the_file_and_keeps_the_umask_mode(old_file):
+    path, before = old_file
+    write_atomically(path, "new text\n")
+    assert path.read_text() == "new text\n" and before != path.read_bytes()
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask
 
 
 # ----------------------------------------------------------------------------- rendered cell

@@ -1,9 +1,11 @@
-"""`ibvs retrain`: from a real cell's recording it reproduces the online model; from a bare
-recording of `train/sample` messages (any cell, no schemas, NaN, outliers) it recovers J."""
+"""`ibvs retrain`: from a real cell's recording it reproduces the online model exactly (f_d
+too), also one the service could not save; from a bare recording of `train/sample` messages
+(any cell, no schemas, NaN, outliers) it recovers J."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
@@ -11,11 +13,12 @@ import numpy as np
 import pytest
 from mcap.writer import Writer
 
-from common.jacobian import load_model
-from common.messages import TrainSample
+from common.jacobian import JacobianModel, model_from_json
+from common.messages import TrainResult, TrainSample
 from common.pose import DOFS
 from services.cellrun import CellRun, CellSpec
 from services.cli import main
+from services.modelfile import load_model
 
 FAST = Path(__file__).parent / "data" / "cell-fast.toml"
 
@@ -70,51 +73,109 @@ def retrain(capsys, *args: str) -> tuple[int, str, str]:
 
 # ----------------------------------------------------------------------------- the real cell
 
+@dataclass(frozen=True)
+class TwoRuns:
+    """A lockstep cell trained twice; the second model could not be saved."""
+
+    record: Path
+    model_path: Path
+    saved: JacobianModel   # run 1, read from the model file the service wrote
+    first: TrainResult
+    second: TrainResult
+    status: dict
+
+
 @pytest.fixture(scope="module")
 def cell_recording(tmp_path_factory):
+    """Train, then put a directory where the model file is (the save's rename must fail, as
+    on a full disk or a read-only folder) and train again; the servo's status after that."""
     work = tmp_path_factory.mktemp("cell")
     spec = CellSpec(lockstep=True, seed=3, config=FAST, record=work / "run.mcap",
                     model=work / "model.json")
     with CellRun(spec, work) as cell:
-        result = cell.train()
-    assert result.ok, result.message
-    return spec.record, Path(result.model_path), result
+        first = cell.train()
+        assert first.ok, first.message
+        saved = load_model(first.model_path)
+        spec.model.unlink()
+        spec.model.mkdir()
+        (spec.model / "not-a-model").write_text("x")
+        second = cell.train()
+        status = cell.ask("servo", "status").data
+    return TwoRuns(spec.record, spec.model, saved, first, second, status)
+
+
+def assert_same_fit(again: JacobianModel, online: JacobianModel) -> None:
+    for name in ("J", "intercept", "curvature", "sigma", "support", "accepted", "n_rejected",
+                 "f_d"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(online, name), name)
+    assert (again.method, again.degree, again.task) == (online.method, online.degree,
+                                                        online.task)
 
 
 @pytest.mark.integration
 def test_retraining_reproduces_the_online_model(cell_recording, tmp_path, capsys):
-    record, online_path, result = cell_recording
+    runs = cell_recording
     out = tmp_path / "retrained.json"
-    code, text, _ = retrain(capsys, record, "-o", out)
+    code, text, _ = retrain(capsys, runs.record, "-o", out, "--run", "1")
     assert code == 0
-    online, again = load_model(online_path), load_model(out)
-    for name in ("J", "intercept", "curvature", "sigma", "support", "accepted", "n_rejected"):
-        np.testing.assert_array_equal(getattr(again, name), getattr(online, name), name)
-    assert (again.method, again.degree, again.task) == (online.method, online.degree,
-                                                        online.task)
-    # f_d: the online servo pools its f_d frames (not train/sample messages) with the
-    # samples at r = 0; from the samples alone it agrees to the extractor's noise
-    assert np.max(np.abs(again.f_d - online.f_d)) < 0.5
-    assert "difference from the model of train/result #1" in text
-    assert "J, max |new - old| per DOF: x 0 px/mm (0 %)" in text
-    assert "acceptance: unchanged" in text and "verdict: usable" in text
-    assert again.recording == record.name and again.training["samples"] == result.samples
+    again = load_model(out)
+    assert_same_fit(again, runs.saved)  # f_d too: by default the recorded model's
+    assert "f_d the recorded model's" in text
+    assert ("difference from the model of train/result #1: none (J, f_d, sigma and "
+            "acceptance equal)") in text
+    assert "verdict: usable" in text
+    assert again.recording == runs.record.name
+    assert again.training["samples"] == runs.first.samples
+
+
+@pytest.mark.integration
+def test_f_d_from_the_samples_misses_the_online_one_by_the_extractor_noise(cell_recording,
+                                                                           tmp_path, capsys):
+    """The online f_d pools frames that are not train/sample messages: why the recorded f_d
+    is the default."""
+    runs = cell_recording
+    out = tmp_path / "samples.json"
+    code, text, _ = retrain(capsys, runs.record, "-o", out, "--run", "1", "--f-d", "samples")
+    assert code == 0 and "f_d median of the samples at r = 0" in text
+    again = load_model(out)
+    np.testing.assert_array_equal(again.J, runs.saved.J)
+    assert 0 < np.max(np.abs(again.f_d - runs.saved.f_d)) < 0.5
+
+
+@pytest.mark.integration
+def test_a_model_that_cannot_be_saved_is_used_and_the_recording_keeps_it(cell_recording,
+                                                                         tmp_path, capsys):
+    runs = cell_recording
+    result = runs.second
+    assert result.ok and result.model_path == "", result.message
+    assert result.message.startswith("WARNING: the new model is in use but NOT SAVED: "
+                                     f"cannot write {runs.model_path}")
+    assert "trained from" in result.message  # the training's own message follows
+    assert sorted(p.name for p in runs.model_path.iterdir()) == ["not-a-model"]
+    assert not list(runs.model_path.parent.glob(".model.json.tmp*"))  # nothing half-written
+    unsaved = model_from_json(result.model_json, "train/result #2")
+    assert not np.array_equal(unsaved.J, runs.saved.J)  # a different fit, so the next check
+    assert runs.status["condition_number"] == unsaved.condition_number  # tells them apart
+    out = tmp_path / "recovered.json"
+    code, text, _ = retrain(capsys, runs.record, "-o", out)  # the last run: the unsaved one
+    assert code == 0 and "training run 2 of 2" in text
+    assert_same_fit(load_model(out), unsaved)
 
 
 @pytest.mark.integration
 def test_retrain_with_another_estimator_reports_the_difference(cell_recording, tmp_path,
                                                                capsys):
-    record, online_path, _ = cell_recording
+    runs = cell_recording
     out = tmp_path / "ls.json"
-    code, text, _ = retrain(capsys, record, "-o", out, "--estimator", "gm-paper",
-                            "--degree", "1", "--sigma", "4", "--task", "other")
+    code, text, _ = retrain(capsys, runs.record, "-o", out, "--run", "1", "--estimator",
+                            "gm-paper", "--degree", "1", "--sigma", "4", "--task", "other")
     if code != 0:  # the paper's line may be refused on curved sweeps: then no file at all
         assert not out.exists()
         return
-    model, online = load_model(out), load_model(online_path)
+    model = load_model(out)
     assert (model.method, model.degree, model.task) == ("gm-paper", 1, "other")
     assert np.all(model.sigma == 4.0) and model.sigma_source == "given"
-    assert not np.array_equal(model.J, online.J)
+    assert not np.array_equal(model.J, runs.saved.J)
     assert "method: gm -> gm-paper" in text and "degree: 2 -> 1" in text
 
 
@@ -132,7 +193,10 @@ def test_retrain_from_a_bare_recording_of_train_samples(tmp_path, capsys):
     assert model.task == "roof" and model.accepted.all()
     assert np.all(model.n_rejected.sum(axis=0) > 0)  # the sparks were seen as outliers
     assert "carries no model of this run" in text
+    assert "f_d median of the samples at r = 0" in text
     assert json.loads(out.read_text())["format"] == "ibvs-jacobian/1"
+    code, _, err = retrain(capsys, rec, "-o", tmp_path / "r.json", "--f-d", "recorded")
+    assert code == 2 and "carries no model" in err and not (tmp_path / "r.json").exists()
 
 
 def test_retrain_picks_a_run_and_a_cell(tmp_path, capsys):
