@@ -1,17 +1,65 @@
-"""Imports point down: the pure cores in `common` never import services, Zenoh, MCAP or
-clocks-and-files modules of the services layer."""
+"""Imports point down and the pure cores in `common` do no I/O: they import no services, Zenoh,
+MCAP, sockets, processes, files or clocks, and call nothing that reads or writes a file, reads
+a clock, sleeps or prints (checked on the syntax tree, so a comment or a string never counts)."""
+
+from __future__ import annotations
 
 import ast
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
-FORBIDDEN_IN_CORES = {"zenoh", "mcap", "services", "socket", "subprocess"}
-# The bus and message layers are allowed their own dependencies.
-NOT_PURE = {"bus"}
+FORBIDDEN_IMPORTS = {
+    "zenoh", "mcap", "services", "socket", "subprocess",          # other layers, the network
+    "os", "pathlib", "shutil", "tempfile", "glob",               # files
+    "time", "logging",                                           # clocks, logs
+}
+FORBIDDEN_CALLS = {  # fully qualified, after resolving the module's imports
+    "open", "print", "input", "breakpoint", "sys.exit", "sys.stdout.write",
+    "sys.stderr.write",
+    "time.time", "time.time_ns", "time.monotonic", "time.monotonic_ns", "time.perf_counter",
+    "time.sleep", "datetime.datetime.now", "datetime.datetime.utcnow", "datetime.datetime.today",
+    "datetime.date.today",
+    "numpy.load", "numpy.save", "numpy.savez", "numpy.savez_compressed", "numpy.loadtxt",
+    "numpy.savetxt", "numpy.genfromtxt", "numpy.fromfile",
+    "cv2.imread", "cv2.imwrite", "cv2.VideoCapture", "cv2.VideoWriter", "cv2.imshow",
+}
+FORBIDDEN_METHODS = {"read_text", "write_text", "read_bytes", "write_bytes", "tofile"}
+ALLOWED = {
+    "bus.py": "the bus layer: the Zenoh session, its config files and the clock that stamps "
+              "messages",
+}
+"""Modules of common/ (path relative to common/) that may do I/O, each with the reason."""
 
 
-def _imports(path: Path) -> set[str]:
-    tree = ast.parse(path.read_text(), filename=str(path))
+def _aliases(tree: ast.AST) -> dict[str, str]:
+    """Local name -> what it is: ``import numpy as np`` gives np -> numpy, ``from datetime
+    import datetime`` gives datetime -> datetime.datetime."""
+    names: dict[str, str] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                top = a.name.split(".")[0]
+                names[a.asname or top] = a.name if a.asname else top
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            for a in node.names:
+                names[a.asname or a.name] = f"{node.module}.{a.name}"
+    return names
+
+
+def _dotted(node: ast.expr) -> list[str] | None:
+    """``a.b.c`` -> ["a", "b", "c"]; None for anything but a chain of names."""
+    parts = []
+    while isinstance(node, ast.Attribute):
+        parts.append(node.attr)
+        node = node.value
+    if not isinstance(node, ast.Name):
+        return None
+    return [node.id, *reversed(parts)]
+
+
+def _imports(tree: ast.AST) -> set[str]:
     names: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -21,19 +69,82 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
-def test_common_cores_do_not_import_io_layers():
-    offenders = []
-    for path in sorted((ROOT / "common").rglob("*.py")):
-        rel = path.relative_to(ROOT / "common")
-        if rel.parts[0] in NOT_PURE or rel.stem in NOT_PURE:
-            continue
-        bad = _imports(path) & FORBIDDEN_IN_CORES
-        if bad:
-            offenders.append(f"{path.relative_to(ROOT)} imports {sorted(bad)}")
-    assert not offenders, "pure cores must not do I/O:\n" + "\n".join(offenders)
+def _bad_call(node: ast.Call, aliases: dict[str, str]) -> str | None:
+    func = node.func
+    if isinstance(func, ast.Attribute) and func.attr in FORBIDDEN_METHODS:
+        return f".{func.attr}()"
+    parts = _dotted(func)
+    if parts is None:
+        return None
+    qualified = ".".join([aliases.get(parts[0], parts[0]), *parts[1:]])
+    return f"{qualified}()" if qualified in FORBIDDEN_CALLS else None
+
+
+def io_problems(source: str, filename: str = "<core>") -> list[str]:
+    """What in ``source`` is I/O a pure core must not do, one ``line N: what`` each."""
+    tree = ast.parse(source, filename=filename)
+    aliases = _aliases(tree)
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import | ast.ImportFrom):
+            bad = _imports(node) & FORBIDDEN_IMPORTS
+            if bad:
+                out.append(f"line {node.lineno}: imports {', '.join(sorted(bad))}")
+        elif isinstance(node, ast.Call):
+            bad_call = _bad_call(node, aliases)
+            if bad_call:
+                out.append(f"line {node.lineno}: calls {bad_call}")
+    return out
+
+
+def _cores() -> list[Path]:
+    return [p for p in sorted((ROOT / "common").rglob("*.py"))
+            if p.relative_to(ROOT / "common").as_posix() not in ALLOWED]
+
+
+def test_common_cores_do_no_io():
+    offenders = [f"{p.relative_to(ROOT)} {problem}" for p in _cores()
+                 for problem in io_problems(p.read_text(), str(p))]
+    assert not offenders, "pure cores must not do I/O (services do it):\n" + "\n".join(
+        offenders)
+
+
+def test_every_allowed_exception_exists():
+    missing = [name for name in ALLOWED if not (ROOT / "common" / name).is_file()]
+    assert not missing, f"ALLOWED names modules that are gone: {missing}"
 
 
 def test_nothing_in_common_imports_services():
     offenders = [str(p.relative_to(ROOT)) for p in (ROOT / "common").rglob("*.py")
-                 if "services" in _imports(p)]
+                 if "services" in _imports(ast.parse(p.read_text()))]
     assert not offenders, offenders
+
+
+@pytest.mark.parametrize(("source", "reported"), [
+    ("open('m.json')", "calls open()"),
+    ("from pathlib import Path\nPath('m').write_text('x')", "imports pathlib"),
+    ("def f(p):\n    return p.read_text()", "calls .read_text()"),
+    ("def f(p, b):\n    p.write_bytes(b)", "calls .write_bytes()"),
+    ("def f(p):\n    return p.read_bytes()", "calls .read_bytes()"),
+    ("import time\nt = time.monotonic()", "calls time.monotonic()"),
+    ("import time as t\nx = t.time()", "calls time.time()"),
+    ("from time import monotonic as clock\nx = clock()", "imports time"),
+    ("from datetime import datetime\nnow = datetime.now()", "calls datetime.datetime.now()"),
+    ("import datetime\nnow = datetime.datetime.now()", "calls datetime.datetime.now()"),
+    ("import os\nos.replace('a', 'b')", "imports os"),
+    ("import os.path", "imports os"),
+    ("import numpy as np\nnp.save('a.npy', 1)", "calls numpy.save()"),
+    ("print('done')", "calls print()"),
+    ("import sys\nsys.stderr.write('x')", "calls sys.stderr.write()"),
+])
+def test_the_checker_sees_each_kind_of_io(source, reported):
+    assert any(reported in p for p in io_problems(source)), io_problems(source)
+
+
+def test_the_checker_leaves_pure_code_alone():
+    source = ('"""open(f) and time.time() in a docstring"""\n'
+              "from datetime import datetime\nimport numpy as np\n"
+              "def f(text, model):\n"
+              "    t = datetime.fromisoformat(text)  # open() in a comment\n"
+              "    return np.median(model.read), model.open, t\n")
+    assert io_problems(source) == []
