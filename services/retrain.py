@@ -136,27 +136,26 @@ def _sigma(text: str | None, old: JacobianModel | None) -> tuple[Any, str]:
     return value, f"--sigma {value:g} px^2"
 
 
-def _f_d(choice: str | None, old: JacobianModel | None) -> tuple[np.ndarray | None, str]:
-    """``(f_d for build_model, how it was chosen)``: None means the samples' median at r = 0.
+def _f_d(choice: str | None, old: JacobianModel | None) -> np.ndarray | None:
+    """f_d for build_model (px, (8,)); None means the median of the samples at r = 0.
 
     By default the recorded model's f_d (px, (8,)) when it has one that is finite: the online
     servo's f_d pools frames that are not recorded as ``train/sample``.
     """
     usable = old is not None and bool(np.all(np.isfinite(old.f_d)))
     if choice == "samples" or (choice is None and not usable):
-        return None, "median of the samples at r = 0"
+        return None
     if old is None:
         raise UserError("--f-d recorded: the recording carries no model for this run; use "
                         "--f-d samples")
-    return np.array(old.f_d), "the recorded model's"
+    return np.array(old.f_d)
 
 
 def fit_settings(args: argparse.Namespace, old: JacobianModel | None) -> dict[str, Any]:
-    """build_model keyword arguments: the command line's, else the recorded model's; the
-    ``*_how`` entries say how sigma and f_d were chosen."""
+    """build_model keyword arguments (the command line's, else the recorded model's) and
+    ``sigma_how``, how sigma was chosen."""
     sigma, how = _sigma(args.sigma, old)
-    f_d, f_d_how = _f_d(args.f_d, old)
-    kw: dict[str, Any] = {"sigma": sigma, "sigma_how": how, "f_d": f_d, "f_d_how": f_d_how,
+    kw: dict[str, Any] = {"sigma": sigma, "sigma_how": how, "f_d": _f_d(args.f_d, old),
                           "method": args.estimator or (old.method if old else "gm"),
                           "task": args.task or (old.task if old else "sunroof")}
     degree = args.degree or (old.degree if old else None)
@@ -168,7 +167,7 @@ def fit_settings(args: argparse.Namespace, old: JacobianModel | None) -> dict[st
 def retrain(samples: list[TrainSample], settings: dict[str, Any], recording: str,
             old: JacobianModel | None) -> JacobianModel:
     """Fit the model; a rejected fit raises UserError after printing its report."""
-    kw = {k: v for k, v in settings.items() if not k.endswith("_how")}
+    kw = {k: v for k, v in settings.items() if k != "sigma_how"}
     training = {"retrained_from": recording, "samples": len(samples)}
     if old is not None:
         training.update({k: v for k, v in old.training.items() if k != "sweeps"})
@@ -196,8 +195,9 @@ def run(args: argparse.Namespace) -> int:
     settings = fit_settings(args, old)
     print(f"{rec.path}: training run {n} of {runs}, {len(samples)} samples"
           + (f" ({bad} did not decode and were skipped)" if bad else "")
-          + f"; method {settings['method']}, sigma {settings['sigma_how']}, "
-          f"f_d {settings['f_d_how']}")
+          + f"; method {settings['method']}, sigma {settings['sigma_how']}, f_d "
+          + ("median of the samples at r = 0" if settings["f_d"] is None
+             else "the recorded model's"))
     if bad:
         print(f"warning: {bad} train/sample payloads did not decode", file=sys.stderr)
     model = retrain(samples, settings, rec.path.name, old)
