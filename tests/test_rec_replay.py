@@ -37,11 +37,21 @@ def _replay(rec: Path, cell: str, ep: str, *extra: str, wait_for: str | None = "
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
 
 
+def _wait_recorded(out: Path, n: int) -> None:
+    """Wait until the recorder's .tmp file holds ``n`` messages: replay's exit does not mean
+    the recorder has received them all, and a stopped recorder records nothing more."""
+    tmp = out.with_name(out.name + ".tmp")
+    assert poll_until(lambda: tmp.exists() and len(read_recording(tmp)) >= n, 20.0, 0.2), \
+        f"the recorder got {len(read_recording(tmp)) if tmp.exists() else 0} of {n} messages"
+
+
 def test_replay_is_byte_identical_per_topic(tmp_path):
     ep, out = free_endpoint(), tmp_path / "replayed.mcap"
     rec = start_recorder("rp1", ep, "-o", str(out))
     try:
         done = _replay(SAMPLE, "rp1", ep, "--speed", "0")
+        if done.returncode == 0:
+            _wait_recorded(out, len(read_recording(SAMPLE)))
     finally:
         code, text = stop(rec, signal.SIGINT)
     assert done.returncode == 0, done.stderr
@@ -58,10 +68,12 @@ def test_replay_keeps_the_timing_and_filters_topics(tmp_path):
     rec = start_recorder("rp2", ep, "-o", str(out))
     try:
         done = _replay(SAMPLE, "rp2", ep, "--speed", "20", "--topics", "train/*")
+        original = [m for m in read_recording(SAMPLE) if "/train/" in m.topic]
+        if done.returncode == 0:
+            _wait_recorded(out, len(original))
     finally:
         stop(rec, signal.SIGINT)
     assert done.returncode == 0, done.stderr
-    original = [m for m in read_recording(SAMPLE) if "/train/" in m.topic]
     replayed = read_recording(out)
     assert {m.topic.split("/", 2)[2] for m in replayed} == {"train/sample", "train/progress",
                                                             "train/result"}
