@@ -139,8 +139,8 @@ def _sigma(text: str | None, old: JacobianModel | None) -> tuple[Any, str]:
 def _f_d(choice: str | None, old: JacobianModel | None) -> np.ndarray | None:
     """f_d for build_model (px, (8,)); None means the median of the samples at r = 0.
 
-    By default the recorded model's f_d (px, (8,)) when it has one that is finite: the online
-    servo's f_d pools frames that are not recorded as ``train/sample``.
+    By default the recorded model's f_d when it has one that is finite: the online servo's
+    f_d pools frames that are not recorded as ``train/sample``.
     """
     usable = old is not None and bool(np.all(np.isfinite(old.f_d)))
     if choice == "samples" or (choice is None and not usable):
