@@ -129,8 +129,8 @@ def main() -> None:
     b = extra["bounds"]
     body = f"""Closed loop in one process (`common.closed_loop.run_scenario`, lockstep): train with
 the lamp and sparks on (paper's plan: x, y, z over 20 mm in 1 mm steps, a, b, c over 5 deg in 0.5
-deg steps, 3 frames per pose: 288 samples), fit J with each estimator (GM scale fixed at
-4 px^2, see below), then servo with the KRC emulation's arm (1 cycle transport delay, 24 ms
+deg steps, 3 frames per pose: 288 samples), fit J with each estimator (automatic GM
+scale, see below), then servo with the KRC emulation's arm (1 cycle transport delay, 24 ms
 lag, 0.01 mm repeatability, 4 mm / 0.3 deg per-cycle limit) and sparks on. Converged = enters
 and stays 50 cycles within 0.1 mm and 0.0002 rad of the true desired pose on every DOF;
 steady RMS over the last 100 (50 for the random trials) cycles. Targets: <= 15 cycles,
@@ -157,17 +157,16 @@ Total benchmark time {time.perf_counter() - t_start:.0f} s.
 """
     write_section("servo", "Servo: closed loop from the paper's initial error and 50 random errors",
                   body + NOTES,
-                  command="/work/venv/bin/python tests/benchmarks/bench_servo.py")
+                  command="python -m tests.benchmarks.bench_servo")
 
 
 NOTES = """
 Notes:
 
-- GM scale: the fits use sigma = 4 px^2 (`closed_loop.FIT_SIGMA_PX2`). With the estimator's
-  automatic sigma (from the pooled residuals, about 0.15 px here) the GM model is *rejected* by
-  the support test: over the paper's +-2.5 deg sweeps the simulated features curve away from a
-  straight line by up to 1.3 px (a, b sweeps; 0.5 px for z), so the sweep ends look like
-  outliers. The paper set sigma empirically; this is that choice.
+- GM scale: the estimator's automatic sigma (pooled over the 48 fits). The fits use the default
+  quadratic feature model of `common.jacobian.build_model` (docs/ARCHITECTURE.md): over the
+  paper's +-2.5 deg sweeps the simulated features curve away from a straight line by up to
+  1.3 px, which a straight line with a noise-sized sigma would take for outliers.
 - Servo law beyond the paper (`common/control.py`): Smith-predictor lag compensation
   (e = J+ (f - f_d) + (RSol - RIst)), a per-corner motion-consistency gate plus a GM solve
   over the 8 rows, and hold when the rows left are ill-conditioned.
