@@ -45,15 +45,15 @@ from common.krc.rsi import (
     format_rob,
     parse_sen,
 )
-from services._common import add_bus_arguments, setup_logging
-from services.robot_adapter import (
+from services._common import add_bus_arguments
+from services.adapter_shared import (
     add_controller_arguments,
-    check_controller_args,
+    controller_config,
     install_named_stop_handlers,
-    krc_config_from_args,
     parse_host_port,
     resolve_host,
     set_realtime_priority,
+    shutdown_reason,
     sleep_until,
 )
 
@@ -214,9 +214,7 @@ def open_link(args: argparse.Namespace) -> tuple[socket.socket, tuple[str, int]]
 
 def run(args: argparse.Namespace) -> int:
     """Run the emulated controller until SIGINT/SIGTERM; 0 after a clean shutdown."""
-    setup_logging(args.log_level)
-    cfg = krc_config_from_args(args)
-    check_controller_args(args, cfg)
+    cfg = controller_config(args)
     sock, target = open_link(args)
     stop, signal_names = install_named_stop_handlers()
     with contextlib.closing(sock):
@@ -230,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
             skipped = run_realtime(emu, stop, args.spin_ms / 1e3)
         else:
             skipped = run_lockstep(emu, stop, args.lockstep_timeout)
-        emu.shutdown(f"shutdown: {signal_names[-1] if signal_names else 'stop requested'}")
+        emu.shutdown(shutdown_reason(signal_names))
         log.info("krc-emulator stopped at ipoc %d: %s; answers %s; dropped %s; skipped %d; "
                  "send errors %d", emu.core.ipoc, emu.core.state().counters,
                  dict(emu.verdicts), dict(emu.dropped), skipped, emu.send_errors)

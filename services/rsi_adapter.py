@@ -7,7 +7,9 @@ with that ipoc's ``robot/correction``, or zero (counted late) after ``--rsi-repl
 (lockstep: ``--lockstep-timeout``). Bad packets are dropped unanswered and counted; only
 ``status`` is served on ``robot/command`` (the controller decides enable/stop). Same
 ``robot/state`` contract as the emulated backend (:mod:`services.robot_adapter`, which holds
-the flags, the dispatch and what both backends share): the servo cannot tell them apart.
+the dispatch; what both share is :mod:`services.adapter_shared`): the servo cannot tell them
+apart. Only a correction the inbox takes as the servo's (the first of its stream for that
+ipoc) is forwarded; the others are counted in ``rejected`` and ``dropped``.
 
 No packet for ``--rsi-link-timeout`` after the link was up publishes one ``stopped`` state;
 SIGINT/SIGTERM publish a last ``stopped`` state (``shutdown: SIGTERM``), close, exit 0.
@@ -30,7 +32,7 @@ from common.errors import ConfigError, UserError
 from common.krc import DEFAULT_START_POSE_MM_DEG, KrcConfig
 from common.krc.rsi import MAX_PACKET_BYTES, RobPacket, RobReceiver, RsiPacketError, RsiSensor
 from common.messages import Command, Reply
-from services.robot_adapter import (
+from services.adapter_shared import (
     BusSide,
     Ring,
     install_named_stop_handlers,
@@ -39,6 +41,7 @@ from services.robot_adapter import (
     resolve_host,
     set_realtime_priority,
     shutdown_reason,
+    wait_for_services,
 )
 
 log = logging.getLogger("robot-adapter")
@@ -126,8 +129,9 @@ class RsiAdapter(BusSide):
             status="stopped" if pkt.stop_reason else "running", stop_reason=pkt.stop_reason,
             active=self.sensor.active and not pkt.stop_reason,
             late=self.sensor.counters.consecutive_late,
-            rejected=self.inbox.stale + self.bus_rejected,
-            dropped=sum(self.receiver.dropped.values()) + self.bus_rejected))
+            rejected=self.inbox.stale + self.bus_rejected + self.inbox.refused,
+            dropped=sum(self.receiver.dropped.values()) + self.bus_rejected
+            + self.inbox.refused))
 
     def publish_stopped(self, reason: str) -> None:
         """A ``stopped`` state for the cycle after the last (link lost, shutdown); the poses
@@ -221,6 +225,7 @@ def run_rsi_backend(args: argparse.Namespace, cfg: KrcConfig) -> int:
         adapter = RsiAdapter(bus, sock, receiver, sensor, args.mode, reply_s, stop)
         log.info("robot-adapter on cell %s: rsi-udp on %s, %s mode, answer within %.1f ms",
                  args.cell, sock_address(sock), args.mode, reply_s * 1e3)
+        wait_for_services(bus, args, stop)  # packets meanwhile wait in the socket buffer
         set_realtime_priority(args.rt_priority)
         serve_rsi(adapter, link_timeout_s)
         adapter.publish_stopped(shutdown_reason(signal_names, "stop"))

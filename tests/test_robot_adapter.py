@@ -22,8 +22,10 @@ from pathlib import Path
 import pytest
 
 from common.bus import Bus, BusConfig
-from common.krc import DEFAULT_START_POSE_MM_DEG
+from common.krc import DEFAULT_START_POSE_MM_DEG, KrcConfig, KrcController
 from common.messages import Command, RobotCorrection, RobotState
+from services.cellrun import stop_process_group
+from services.robot_adapter import Adapter, BusSide
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[1]
@@ -248,3 +250,118 @@ def test_status_command_reports_counters_and_timing(adapter):
     assert tuple(reply.data["config"]["start_pose_mm_deg"]) == DEFAULT_START_POSE_MM_DEG
     bad = a.command("dance")
     assert not bad.ok and "unknown command" in bad.message
+
+
+# -- the correction inbox, in process (a stand-in bus: no session, no clock) -------------------
+
+class StandInBus:
+    """Just enough of :class:`common.bus.Bus` for a BusSide: states sent are kept."""
+
+    def __init__(self) -> None:
+        self.rejects: dict[str, int] = {}
+        self.sent: list[RobotState] = []
+
+    def key(self, suffix: str) -> str:
+        return f"ibvs/t/{suffix}"
+
+    def publisher(self, _msg_type: type, realtime: bool = False) -> StandInBus:
+        return self
+
+    def put(self, msg: RobotState) -> None:
+        self.sent.append(msg)
+
+    def subscribe(self, *_args: object) -> None:
+        pass
+
+    def queryable(self, *_args: object) -> None:
+        pass
+
+
+def correction(ipoc: int, seq: int, x_mm: float) -> RobotCorrection:
+    """A correction of ``x_mm`` in X as publisher ``seq`` of some publisher sent it."""
+    return RobotCorrection(ipoc=ipoc, rkorr=(x_mm, 0.0, 0.0, 0.0, 0.0, 0.0)).stamped(seq, 0)
+
+
+def lockstep_cycle(a: Adapter, *arrivals: RobotCorrection) -> float:
+    """One lockstep cycle of the emulated backend with these corrections arriving in it;
+    the commanded X (RSol) after it, in mm."""
+    start_s = a.core.ipoc * a.core.config.cycle_s
+    a.begin(start_s)
+    for msg in arrivals:
+        a._on_correction(msg, "")
+    a.finish(start_s + a.core.config.cycle_s, received_at_s=start_s)
+    return a.core.state().rsol_mm_deg[0]
+
+
+@pytest.fixture
+def emulated() -> Adapter:
+    return Adapter(StandInBus(), KrcController(KrcConfig(seed=1)), "lockstep")
+
+
+def test_the_first_correction_of_a_cycle_wins_and_a_duplicate_is_rejected(emulated):
+    x0 = emulated.core.state().rsol_mm_deg[0]
+    assert lockstep_cycle(emulated, correction(1, 0, 0.5)) == pytest.approx(x0 + 0.5)
+    # an injected copy for the same ipoc, even with the servo's next seq, changes nothing
+    x = lockstep_cycle(emulated, correction(2, 1, 0.5), correction(2, 2, 3.0))
+    assert x == pytest.approx(x0 + 1.0)
+    assert emulated.core.state().counters.rejected_ipoc == 1  # the controller: DUPLICATE
+    assert emulated._status_data()["superseded"] == 1
+    # the injection did not use up the servo's next seq: its next correction still counts
+    assert lockstep_cycle(emulated, correction(3, 2, 0.5)) == pytest.approx(x0 + 1.5)
+
+
+def test_a_correction_off_the_servos_seq_stream_is_never_applied(emulated):
+    x0 = emulated.core.state().rsol_mm_deg[0]
+    lockstep_cycle(emulated, correction(1, 5, 0.5))
+    # the servo is silent; someone else's publisher (seq 0) answers: not applied, late
+    assert lockstep_cycle(emulated, correction(2, 0, 3.0)) == pytest.approx(x0 + 0.5)
+    assert emulated.core.state().counters.late_total == 1
+    # the servo goes on after a cycle it skipped (ipoc +2, seq +1): taken
+    assert lockstep_cycle(emulated, correction(3, 6, 0.5)) == pytest.approx(x0 + 1.0)
+    # a restarted servo (seq from 0): refused until 3 in a row follow each other, then taken
+    xs = [lockstep_cycle(emulated, correction(ipoc, seq, 0.5))
+          for ipoc, seq in ((4, 0), (5, 1), (6, 2), (7, 3))]
+    assert xs == pytest.approx([x0 + 1.0, x0 + 1.0, x0 + 1.5, x0 + 2.0])
+    data = emulated._status_data()
+    assert data["out_of_stream"] == 3 and data["stream_resyncs"] == 1
+
+
+def test_a_flood_of_other_cycles_never_pushes_out_this_cycles_correction():
+    side = BusSide(StandInBus(), "lockstep")
+    side.send(side.state_message(ipoc=5, rist=DEFAULT_START_POSE_MM_DEG,
+                                 rsol=DEFAULT_START_POSE_MM_DEG, delay=0, status="running",
+                                 stop_reason=""))
+    side._on_correction(correction(5, 0, 0.5), "")
+    for k in range(6, 300):  # future cycles, even with seqs that continue the stream
+        side._on_correction(correction(k, k - 5, 1.0), "")
+    for k in range(1, 300):  # stale cycles, off the stream
+        side._on_correction(correction(k % 4 + 1, 0, 2.0), "")
+    assert side.inbox.take(5, deadline_s=float("inf")) == (0.5, 0.0, 0.0, 0.0, 0.0, 0.0)
+    assert side.inbox.ahead == 294
+
+
+def test_wait_for_holds_the_first_state_until_the_service_is_up():
+    cell, endpoint = "t" + uuid.uuid4().hex[:10], f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "robot-adapter", "--cell", cell, "--listen",
+         endpoint, "--connect", endpoint, "--mode", "lockstep", "--wait-for", "recorder",
+         "--wait-for-s", "60"], cwd=ROOT, start_new_session=True, stderr=subprocess.DEVNULL)
+    log = StateLog()
+    try:
+        with Bus(cell, "test-driver", BusConfig(connect=(endpoint,))) as bus:
+            bus.subscribe(RobotState.KEY, RobotState, log.add)
+            assert bus.wait_for_alive(["robot-adapter"], START_TIMEOUT_S)
+            with log._cv:  # the adapter is up, and waits: nothing is published meanwhile
+                assert not log._cv.wait_for(lambda: log.states, timeout=1.0)
+            with Bus(cell, "recorder", BusConfig(connect=(endpoint,))):
+                first = log.wait(lambda s: True, START_TIMEOUT_S)
+    finally:
+        assert stop_process_group(proc, timeout_s=10.0) == 0
+    assert (first.seq, first.ipoc) == (0, 1)
+
+
+def test_wait_for_gives_up_after_its_timeout_with_a_log_line(adapter):
+    a = adapter("--mode", "lockstep", "--wait-for", "nobody", "--wait-for-s", "0.5")
+    assert (a.first.seq, a.first.ipoc) == (0, 1)
+    assert a.end() == 0
+    assert "--wait-for: nobody not seen within 0.5 s" in a.stderr()
