@@ -2,14 +2,17 @@
 
 Holds the scene (where the car body is, whether the lamp and sparks are on) and publishes it
 on ``sim/scene`` (on change and once a second) for the camera workers, which render from it.
-For every ``robot/state`` it publishes ``sim/truth``: the true pose error of the robot's
-actual pose relative to the car (PROTOCOL.md), for the recorder and for evaluation only; no
-service that controls the robot subscribes to it.
+For every ``robot/state`` of the adapter's stream (:class:`common.fusion.StateFilter`: an
+injected, replayed or duplicated state is refused and counted) it publishes ``sim/truth``: the
+true pose error of the robot's actual pose relative to the car (PROTOCOL.md), for the recorder
+and for evaluation only; no service that controls the robot subscribes to it.
+``--wait-for SERVICE`` (e.g. the recorder) holds the first ``sim/scene`` until that service's
+liveliness token is seen, at most ``--wait-for-s``.
 
 Commands on ``sim/command`` (``ibvs sim new-car ...`` or any Zenoh get):
 ``new-car`` with ``initial_error`` [6] (mm, rad) of the nominal tool pose (or, with
 ``from_robot`` true, of the robot's actual pose now), ``nominal-car`` (the training car),
-``disturb`` with ``on`` true/false, and ``status``.
+``disturb`` with ``on`` true/false, and ``status`` (with ``refused_states``).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from common.bus import Bus
+from common.fusion import StateFilter
 from common.messages import Command, Reply, RobotState, SimScene, SimTruth
 from common.sim import SimCell
 from services._common import (
@@ -32,6 +36,7 @@ from services._common import (
     install_signal_handlers,
     setup_logging,
 )
+from services.adapter_shared import add_wait_arguments, check_wait_args, wait_for_services
 from services.cellconfig import add_config_argument, load_cell_config
 
 log = logging.getLogger("sim-world")
@@ -64,6 +69,7 @@ class World:
         self.scene = Scene(0, nominal, (0.0,) * 6, disturb, seed)
         self._lock = threading.Lock()
         self.robot_pose_mm_deg: np.ndarray | None = None
+        self.states = StateFilter()
 
     def new_car(self, initial_error_mm_rad: np.ndarray | None,
                 from_pose_mm_deg: np.ndarray | None = None) -> Scene:
@@ -88,8 +94,11 @@ class World:
             self.scene = replace(self.scene, scene=self.scene.scene + 1, disturb=bool(on))
             return self.scene
 
-    def truth(self, state: RobotState) -> SimTruth:
-        """The true pose error of the robot's actual pose for the current car."""
+    def truth(self, state: RobotState) -> SimTruth | None:
+        """The true pose error of the robot's actual pose for the current car; None for a
+        state that is not the adapter's next (:class:`common.fusion.StateFilter`)."""
+        if not self.states.accept(state.ipoc, state.seq):
+            return None
         self.robot_pose_mm_deg = np.array(state.rist)
         err = self.cell.pose_error_mm_rad(state.rist, self.scene.car_pose_mm_deg)
         return SimTruth(ipoc=state.ipoc, pose_error=tuple(map(float, err)))
@@ -116,7 +125,8 @@ class World:
             return Reply(ok=True, message=f"disturbances {'on' if scene.disturb else 'off'}",
                          data=_data(scene))
         if cmd.command == "status":
-            return Reply(ok=True, message=f"scene {self.scene.scene}", data=_data(self.scene))
+            return Reply(ok=True, message=f"scene {self.scene.scene}",
+                         data={**_data(self.scene), "refused_states": self.states.refused})
         return Reply(ok=False, message=f"unknown command {cmd.command!r}; use new-car, "
                                        "nominal-car, disturb or status")
 
@@ -132,6 +142,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seed of the disturbances and sensor noise (default: config)")
     parser.add_argument("--no-disturb", action="store_true",
                         help="start with the lamp, sparks, reflections and occlusions off")
+    add_wait_arguments(parser.add_argument_group("start-up"))
     add_config_argument(parser)
     add_bus_arguments(parser)
 
@@ -140,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
     """Serve the simulated world until SIGINT/SIGTERM."""
     setup_logging(args.log_level)
     cfg = load_cell_config(args.config)
+    check_wait_args(args)
     seed = cfg.scenario.seed if args.seed is None else args.seed
     world = World(SimCell(cfg.sim), seed, cfg.scenario.disturb and not args.no_disturb)
     stop = install_signal_handlers()
@@ -149,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
         truth_pub = bus.publisher(SimTruth)
         bus.subscribe(RobotState.KEY, RobotState, lambda m, _k: states.put(m))
         bus.queryable("sim/command", world.handle)
+        wait_for_services(bus, args, stop, log)
         published, last_sent = -1, 0.0
         while not stop.is_set():
             if world.scene.scene != published or time.monotonic() - last_sent > SCENE_REPEAT_S:
@@ -159,5 +172,7 @@ def run(args: argparse.Namespace) -> int:
                 state = states.get(timeout=0.1)
             except queue.Empty:
                 continue
-            truth_pub.put(world.truth(state))
+            truth = world.truth(state)
+            if truth is not None:
+                truth_pub.put(truth)
     return 0
