@@ -72,10 +72,11 @@ class CellSpec:
     def argv(self, name: str, work: Path) -> list[str]:
         """The ``ibvs`` arguments of one service."""
         model = self.model or work / "model.json"
-        base = {
+        recorded = ["--wait-for", "recorder"] if "recorder" in self.services else []
+        base = {  # the first publishers wait for the recorder: it sees their first messages
             "robot-adapter": ["robot-adapter", "--mode",
-                              "lockstep" if self.lockstep else "realtime"],
-            "sim-world": ["sim-world", "--seed", str(self.seed)]
+                              "lockstep" if self.lockstep else "realtime", *recorded],
+            "sim-world": ["sim-world", "--seed", str(self.seed), *recorded]
             + ([] if self.disturb else ["--no-disturb"]),
             "fusion-servo": ["fusion-servo", "--estimator", self.estimator, "--model", str(model)]
             + (["--recording", self.record.name] if self.record else []),
