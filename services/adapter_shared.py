@@ -23,13 +23,14 @@ import threading
 import time
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from common.bus import Bus, check_name
 from common.errors import ConfigError, UserError
+from common.fusion import StateFilter
 from common.krc import KrcConfig
 from common.messages import Command, Reply, RobotCorrection, RobotState
 from services._common import bus_config_from_args, install_signal_handlers, setup_logging
@@ -165,42 +166,37 @@ def controller_config(args: argparse.Namespace) -> KrcConfig:
 class CorrectionStream:
     """Which ``robot/correction`` messages continue the servo's stream (pure; no clock).
 
-    The idea of :class:`common.fusion.StateFilter`, for the other direction: the servo
-    answers every state it takes once, in ipoc order, so its publisher ``seq`` goes +1 per
-    correction while the ipoc goes up at least as much (a state it skipped, or a correction
-    lost, skips ipocs too): a correction is taken when
-    ``1 <= seq - last_seq <= ipoc - last_ipoc <= max_jump``. Anything else (a second one for
-    a cycle, a replay, another publisher's) is refused and counted in ``refused``. A restarted
-    servo counts ``seq`` from 0 again: after ``resync_after`` refused corrections that each
-    follow the previous refused one by exactly +1 in both, that new stream is taken.
+    The servo answers every state it takes once, in ipoc order, so its publisher ``seq``
+    goes +1 per correction while the ipoc goes up at least as much (a state it skipped, or a
+    correction lost, skips ipocs too): a correction is taken when
+    ``1 <= seq - last_seq <= ipoc - last_ipoc`` (and ``seq - last_seq <= max_jump``).
+    The seq half, with its resync rule, is :class:`common.fusion.StateFilter` run on
+    ``(seq, seq)``: a restarted servo counts ``seq`` from 0 again, and after ``resync_after``
+    refused corrections whose seqs follow each other (+1) that new stream is taken.
+    Anything else (a second one for a cycle, a replay, another publisher's) is refused and
+    counted in ``refused``.
     """
 
-    max_jump: int = 50
-    resync_after: int = 3
-    last: tuple[int, int] | None = None
+    seqs: StateFilter = field(default_factory=StateFilter)
+    last_ipoc: int = 0
     refused: int = 0
-    resyncs: int = 0
-    _chain: tuple[int, int] | None = None
-    _chain_len: int = 0
 
     def accept(self, ipoc: int, seq: int) -> bool:
         """True when the correction ``(ipoc, seq)`` continues the stream being followed."""
-        if self.last is None or _continues(self.last, ipoc, seq, self.max_jump):
-            self.last, self._chain, self._chain_len = (ipoc, seq), None, 0
-            return True
-        self.refused += 1
-        chained = self._chain is not None and _continues(self._chain, ipoc, seq, 1)
-        self._chain, self._chain_len = (ipoc, seq), (self._chain_len + 1 if chained else 1)
-        if self._chain_len >= self.resync_after:
-            self.last, self._chain, self._chain_len = (ipoc, seq), None, 0
-            self.resyncs += 1
-            return True
-        return False
+        last = self.seqs.last
+        if last is not None and ipoc - self.last_ipoc < seq - last[1]:
+            self.refused += 1  # the seq went on further than the ipoc: not the servo's
+            return False
+        if not self.seqs.accept(seq, seq):
+            self.refused += 1
+            return False
+        self.last_ipoc = ipoc
+        return True
 
-
-def _continues(last: tuple[int, int], ipoc: int, seq: int, max_jump: int) -> bool:
-    """``1 <= seq - last_seq <= ipoc - last_ipoc <= max_jump``."""
-    return 1 <= seq - last[1] <= ipoc - last[0] <= max_jump
+    @property
+    def resyncs(self) -> int:
+        """How often a new stream (a restarted servo) was taken."""
+        return self.seqs.resyncs
 
 
 @dataclass(frozen=True)
