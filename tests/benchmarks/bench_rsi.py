@@ -1,8 +1,10 @@
 """Benchmark of the RSI XML over UDP link (robot-adapter ``--backend rsi-udp``).
 
 1. Answer time: the adapter (realtime) against this script as a Python UDP controller. Every
-   12 ms (drift-free) the script publishes the ``robot/correction`` for the coming IPOC 4 ms
-   ahead (so the correction is already in when the packet lands), then sends a ``<Rob>``
+   12 ms (drift-free) the script sends a ``<Rob>``; a responder thread in the script answers the
+   adapter's ``robot/state`` for it with a ``robot/correction`` at once (the adapter refuses
+   corrections for cycles it has not published, so one cannot be sent ahead), and the figure
+   is ``<Rob>`` in to ``<Sen>`` out including that Zenoh round trip; then sends a ``<Rob>``
    (RIst, RSol, AIPos, ASPos, Delay, IPOC) and waits for the ``<Sen>``. Figures: packet
    received to answer sent, measured inside the adapter (``status`` -> ``answer_us``); the
    round trip seen by the peer (both sides' Python, two loopback hops); and how many answers
@@ -21,11 +23,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import queue
 import re
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -37,7 +41,7 @@ sys.path.insert(0, str(ROOT))  # run as a script: make `tests` importable
 
 from common.bus import Bus, BusConfig  # noqa: E402
 from common.krc.rsi import RobPacket, SenPacket, format_rob, parse_sen  # noqa: E402
-from common.messages import Command, RobotCorrection  # noqa: E402
+from common.messages import Command, RobotCorrection, RobotState  # noqa: E402
 from services.cellrun import CellRun, CellSpec, stop_process_group  # noqa: E402
 from tests.benchmarks.report import markdown_table, write_section  # noqa: E402
 
@@ -93,6 +97,20 @@ def answer_for(sock: socket.socket, ipoc: int) -> SenPacket | None:
     return None
 
 
+def _rkorr(ipoc: int) -> tuple[float, ...]:
+    return (0.001 * (ipoc % 7), 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def _answer_states(states: queue.SimpleQueue, pub, stop: threading.Event) -> None:
+    """A servo that answers every robot/state at once (off the Zenoh callback thread)."""
+    while not stop.is_set():
+        try:
+            ipoc = states.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        pub.put(RobotCorrection(ipoc=ipoc, rkorr=_rkorr(ipoc)))
+
+
 def answer_time(cycles: int) -> dict:
     """Part 1: the adapter against this script as the controller."""
     cell, endpoint = "b" + uuid.uuid4().hex[:8], f"tcp/127.0.0.1:{free_port()}"
@@ -109,16 +127,18 @@ def answer_time(cycles: int) -> dict:
     try:
         with Bus(cell, "bench-rsi", BusConfig(connect=(endpoint,))) as bus:
             pub = bus.publisher(RobotCorrection, realtime=True)
+            states: queue.SimpleQueue = queue.SimpleQueue()
+            bus.subscribe(RobotState.KEY, RobotState, lambda m, _k: states.put(m.ipoc))
+            stop = threading.Event()
+            responder = threading.Thread(target=_answer_states, args=(states, pub, stop),
+                                         daemon=True)
+            responder.start()
             assert bus.wait_for_alive(["robot-adapter"], 30.0), "the adapter did not start"
             assert pub.wait_for_subscribers(10.0)
             base = warm_up(sock, rsi)
             t0 = time.monotonic() + 0.1
             for k in range(base + 1, base + cycles + 1):
-                start_s = t0 + k * CYCLE_S
-                rkorr = (0.001 * (k % 7), 0.0, 0.0, 0.0, 0.0, 0.0)
-                sleep_until(start_s - 0.004)
-                pub.put(RobotCorrection(ipoc=k, rkorr=rkorr))
-                sleep_until(start_s)
+                sleep_until(t0 + k * CYCLE_S)
                 data = format_rob(RobPacket(k, POSE, POSE, 0, AXES, AXES))
                 sent = time.perf_counter()
                 sock.sendto(data, rsi)
@@ -127,7 +147,8 @@ def answer_time(cycles: int) -> dict:
                     missing += 1
                     continue
                 rtt_us.append((time.perf_counter() - sent) * 1e6)
-                carried += answer.rkorr_mm_deg[0] == round(rkorr[0], 6)
+                carried += answer.rkorr_mm_deg[0] == round(_rkorr(k)[0], 6)
+            stop.set()
             reply = bus.query("robot/command", Command(command="status"), 10.0)
     finally:
         sock.close()
@@ -211,7 +232,7 @@ def report(part1: dict, part2: dict, uptime_before: str) -> str:
         "### 1. Answer time, correction already there "
         f"({n} cycles of 12 ms, {part1['packet_bytes']}-byte `<Rob>` with AIPos/ASPos)",
         markdown_table(["what", "n", "p50 us", "p99 us", "max us"], rows),
-        f"Answers carrying the correction sent 4 ms ahead: {part1['carried']} of {n}; "
+        f"Answers carrying the responder's correction: {part1['carried']} of {n}; "
         f"no answer within 100 ms (counted as missing, not in the round trips): "
         f"{part1['missing']}. Target p99 <= 1 ms inside the "
         f"adapter: **{'met' if p99_ok else 'missed'}**.",
