@@ -17,18 +17,17 @@ import argparse
 import base64
 import json
 import math
-import os
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import msgpack
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
 
 from common.errors import UserError
 from common.messages import message_type_for_key
 from common.recording_analysis import key_suffix
-from services.inspect_recording import Recording, load_recording
+from services.inspect_recording import Recording, load_recording, new_mcap
 
 NULL_NOTE = (" Exported from msgpack by `ibvs export-foxglove`: JSON has no NaN, so a NaN "
              "(missing value) is written as null.")
@@ -125,24 +124,14 @@ def _unpack(data: bytes) -> dict[str, Any] | None:
 
 def export(rec: Recording, dest: Path) -> _Exporter:
     """Write the JSON copy of ``rec`` to ``dest`` (atomically)."""
-    tmp = dest.with_name(dest.name + ".tmp")
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        with open(tmp, "wb") as out:
-            w = Writer(out, compression=CompressionType.ZSTD)
-            w.start(profile="", library="robust-ibvs export-foxglove")
-            ex = _Exporter(w)
-            for m, ch in zip(rec.messages, rec.channel_of, strict=True):
-                ex.add(m.topic, rec.channels[ch].message_encoding, m)
-            for a in rec.attachments:
-                w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-            for name, meta in rec.metadata.items():
-                w.add_metadata(name, meta)
-            w.finish()
-        os.replace(tmp, dest)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with new_mcap(dest, "robust-ibvs export-foxglove") as w:
+        ex = _Exporter(w)
+        for m, ch in zip(rec.messages, rec.channel_of, strict=True):
+            ex.add(m.topic, rec.channels[ch].message_encoding, m)
+        for a in rec.attachments:
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        for name, meta in rec.metadata.items():
+            w.add_metadata(name, meta)
     return ex
 
 

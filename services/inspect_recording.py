@@ -17,8 +17,10 @@ any MCAP file whose messages are msgpack payloads on ``ibvs/<cell>/...`` topics 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import os
 import struct
 import sys
 from collections.abc import Callable, Iterator
@@ -39,6 +41,7 @@ from mcap.records import (
     Schema,
 )
 from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
 
 from common.errors import UserError
 from common.jacobian import JacobianModel
@@ -64,6 +67,24 @@ class RecordingError(UserError):
 
 
 # ----------------------------------------------------------------------------- record level
+
+@contextlib.contextmanager
+def new_mcap(dest: Path, library: str) -> Iterator[Writer]:
+    """A started MCAP writer on ``DEST.tmp``, finished and renamed to ``dest`` when the block
+    ends without error, deleted when it fails: a tool never leaves a file written half."""
+    tmp = dest.with_name(dest.name + ".tmp")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with open(tmp, "wb") as out:
+            writer = Writer(out, compression=CompressionType.ZSTD)
+            writer.start(profile="", library=library)
+            yield writer
+            writer.finish()
+        os.replace(tmp, dest)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
 
 def _chunk_records(chunk: Chunk) -> list[McapRecord]:
     """The records of one chunk, CRC checked; raises whatever a damaged chunk raises."""

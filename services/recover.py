@@ -14,16 +14,15 @@ on disk and cannot be recovered. The output is written as ``FIXED.mcap.tmp`` and
 from __future__ import annotations
 
 import argparse
-import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from mcap.records import Attachment, Channel, Footer, McapRecord, Message, Metadata, Schema
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
 
 from common.errors import UserError
-from services.inspect_recording import RecordingError, scan_records
+from services.inspect_recording import RecordingError, new_mcap, scan_records
 
 RECOVER_METADATA = "ibvs.recover"
 
@@ -112,19 +111,9 @@ def recover(source: Path, dest: Path) -> Salvage:
     if dest.resolve() == source.resolve():
         raise UserError("-o must name a new file, not the damaged one")
     s = Salvage(size_bytes=source.stat().st_size)
-    tmp = dest.with_name(dest.name + ".tmp")
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        with open(tmp, "wb") as out:
-            writer = Writer(out, compression=CompressionType.ZSTD)
-            writer.start(profile="", library="robust-ibvs recover")
-            _copy_all(source, _Copier(writer, s), s)
-            writer.add_metadata(RECOVER_METADATA, _metadata(s, source))
-            writer.finish()
-        os.replace(tmp, dest)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with new_mcap(dest, "robust-ibvs recover") as writer:
+        _copy_all(source, _Copier(writer, s), s)
+        writer.add_metadata(RECOVER_METADATA, _metadata(s, source))
     return s
 
 
