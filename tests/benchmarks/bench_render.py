@@ -112,7 +112,7 @@ def main() -> None:
             f"noise tile, once per camera and cell): {first_ms:.0f} ms.\n\n"
             f"{_jacobian_section(cell)}")
     path = write_section("render", "Simulated cell: rendering time and the truth Jacobian",
-                         body, command="/work/venv/bin/python tests/benchmarks/bench_render.py")
+                         body, command="python -m tests.benchmarks.bench_render")
     print(body)
     print(f"written to {path}")
 

@@ -269,8 +269,7 @@ def main() -> int:
     print(body)
     if not args.no_write:
         write_section("robot-adapter", "robot-adapter: realtime period and correction latency",
-                      body, command="/work/venv/bin/python tests/benchmarks/"
-                                    "bench_robot_adapter.py")
+                      body, command="python -m tests.benchmarks.bench_robot_adapter")
     return 0
 
 

@@ -257,7 +257,7 @@ def main() -> None:
     body = report(part1, part2, uptime_before)
     print(body)
     write_section("rsi", "RSI XML over UDP (robot-adapter rsi-udp backend)", body,
-                  command="/work/venv/bin/python tests/benchmarks/bench_rsi.py")
+                  command="python -m tests.benchmarks.bench_rsi")
 
 
 if __name__ == "__main__":
