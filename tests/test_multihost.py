@@ -463,8 +463,10 @@ def test_rogues_without_the_servo_certificate_never_move_the_robot(cell):
         camera, uncertified = map(_rogue_report, rogues)
         after = _robot(cell)
         # the control: the same rogue with the servo host's identity does move the robot
+        # (the adapter follows one correction stream: a new publisher is taken after three
+        # corrections in a row, so the control answers six cycles)
         control = _rogue_report(cell.rogue("servo-pc", "servo-pc.json5", dx_mm=0.5,
-                                           max_cycles=3))
+                                           max_cycles=6, seconds=30.0))
         moved = _robot(cell)
     finally:
         os.kill(servo_pid, signal.SIGCONT)
