@@ -74,6 +74,9 @@ def time_demo(lockstep: bool) -> tuple[float, int, str]:
     out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900, check=False)
     line = next((ln for ln in out.stdout.splitlines() if ln.startswith("cycles to converge")),
                 out.stdout.strip().splitlines()[-1] if out.stdout.strip() else out.stderr[-200:])
+    if "running the demo again in lockstep" in out.stdout:
+        line = "realtime could not keep the 12 ms cycle (robot stopped: late corrections); " \
+               "fell back to lockstep: " + line
     return time.monotonic() - t0, out.returncode, line.strip()
 
 
