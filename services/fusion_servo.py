@@ -129,6 +129,7 @@ class FusionServo:
         self.last_phase = ""
         self.late_answers = 0
         self.internal_errors = 0
+        self.last_counters: dict[str, int] = {}
         self.states = StateFilter()
         self.watchdog = CameraWatchdog(silent_after=silent_after)
         self.arrived: dict[int, set[int]] = {}
@@ -157,10 +158,11 @@ class FusionServo:
         return {"mode": self.core.mode, "model": str(self.model_path) if model else "",
                 "condition_number": float(model.condition_number) if model else -1.0,
                 "last_training": outcome.message if outcome else "",
-                "counters": self.counters()}
+                "counters": dict(self.last_counters)}
 
     def counters(self) -> dict[str, int]:
-        """Every counter the status reports."""
+        """Every counter the status reports (loop thread only: it reads the watchdog's and the
+        grouper's state; a ``status`` query answers from :attr:`last_counters`)."""
         return {**dataclasses.asdict(self.core.counters),
                 "late_answers": self.late_answers, "internal_errors": self.internal_errors,
                 "bus_rejects": sum(self.bus.rejects.values()),
@@ -169,6 +171,12 @@ class FusionServo:
                 "refused_corners": self.refused_corners, "refused_states": self.states.refused,
                 "state_resyncs": self.states.resyncs,
                 **self.watchdog.counters()}
+
+    def _snapshot_counters(self) -> dict[str, int]:
+        """The counters of this cycle, kept for ``status`` queries (answered on a Zenoh
+        thread, which must not read the loop's structures while the loop changes them)."""
+        self.last_counters = self.counters()
+        return self.last_counters
 
     def _apply_commands(self) -> None:
         while True:
@@ -250,7 +258,7 @@ class FusionServo:
         residual = out.residual_px if np.isfinite(out.residual_px) else float("nan")
         detail = "; ".join(d for d in (self.watchdog.describe(), out.detail) if d)
         self.status.put(ServoStatus(ipoc=out.ipoc, mode=out.mode, residual=residual,
-                                    counters=self.counters(), detail=detail[:200]))
+                                    counters=self._snapshot_counters(), detail=detail[:200]))
         for s in out.samples:
             self.sample_pub.put(TrainSample(dof=s.dof, index=s.index, r=float(s.r),
                                             features=tuple(map(float, s.features)),
