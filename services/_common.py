@@ -23,8 +23,8 @@ import logging
 import signal
 import threading
 
-from common.bus import DEFAULT_CELL, DEFAULT_ENDPOINT, MODES, BusConfig, check_name
 from common.errors import ConfigError, UserError
+from services.bus import DEFAULT_CELL, DEFAULT_ENDPOINT, MODES, BusConfig, check_name
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
 

@@ -28,12 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from common.bus import Bus, check_name
 from common.errors import ConfigError, UserError
 from common.fusion import StateFilter
 from common.krc import KrcConfig
 from common.messages import Command, Reply, RobotCorrection, RobotState
 from services._common import bus_config_from_args, install_signal_handlers, setup_logging
+from services.bus import Bus, check_name
 
 log = logging.getLogger("robot-adapter")
 SERVICE = "robot-adapter"

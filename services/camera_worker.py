@@ -25,7 +25,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.bus import Bus, RateLimitedLog
 from common.config import CellConfig
 from common.fusion import StateFilter
 from common.messages import CameraCorner, RobotState, SimScene
@@ -38,6 +37,7 @@ from services._common import (
     install_signal_handlers,
     setup_logging,
 )
+from services.bus import Bus, RateLimitedLog
 from services.cellconfig import add_config_argument, load_cell_config
 from services.frame_sources import FrameSource, SimSource, open_source
 

@@ -1,7 +1,7 @@
 """Run a whole simulated cell on loopback from Python: for ``ibvs demo``, tests, benchmarks.
 
 :class:`CellRun` writes a host file (a free port, a fresh cell name), starts ``ibvs launch``
-as its own process group, opens a client :class:`common.bus.Bus`, waits until every service's
+as its own process group, opens a client :class:`services.bus.Bus`, waits until every service's
 liveliness token is seen, and on exit stops the launcher (SIGTERM, which stops every service
 cleanly and finishes the recording), then closes the bus. A :class:`Watch` collects the robot
 state, servo status and ground truth the client needs; its callbacks only store values.
@@ -28,9 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.bus import Bus, BusConfig
 from common.errors import UserError
 from common.messages import Command, Reply, RobotState, ServoStatus, SimTruth, TrainResult
+from services.bus import Bus, BusConfig
 
 REPO = Path(__file__).resolve().parents[1]
 CAMERAS = ("camera-1", "camera-2", "camera-3", "camera-4")

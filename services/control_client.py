@@ -15,10 +15,10 @@ import os
 import queue
 import time
 
-from common.bus import Bus
 from common.errors import UserError
 from common.messages import Command, Reply, TrainProgress, TrainResult
 from services._common import add_bus_arguments, bus_config_from_args, setup_logging
+from services.bus import Bus
 
 TARGETS = {"servo": "servo/command", "robot": "robot/command", "sim": "sim/command"}
 

@@ -36,7 +36,6 @@ from pathlib import Path
 
 import numpy as np
 
-from common.bus import Bus
 from common.config import CellConfig
 from common.errors import UserError
 from common.fusion import CameraWatchdog, CycleOutput, FusionCore, StateFilter
@@ -59,6 +58,7 @@ from services._common import (
     install_signal_handlers,
     setup_logging,
 )
+from services.bus import Bus
 from services.cellconfig import add_config_argument, load_cell_config
 from services.modelfile import load_model, save_model
 

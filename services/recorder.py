@@ -37,7 +37,6 @@ from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from common.bus import Bus
 from common.errors import UserError
 from common.messages import message_type_for_key
 from services._common import (
@@ -46,6 +45,7 @@ from services._common import (
     install_signal_handlers,
     setup_logging,
 )
+from services.bus import Bus
 
 log = logging.getLogger(__name__)
 

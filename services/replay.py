@@ -30,7 +30,6 @@ from dataclasses import dataclass
 
 import zenoh
 
-from common.bus import MSGPACK, Bus, poll_until
 from common.errors import UserError
 from common.recording_analysis import key_suffix
 from services._common import (
@@ -39,6 +38,7 @@ from services._common import (
     install_signal_handlers,
     setup_logging,
 )
+from services.bus import MSGPACK, Bus, poll_until
 from services.inspect_recording import Recording, load_recording
 from services.recorder import RAW_ENCODING
 

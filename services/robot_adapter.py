@@ -38,7 +38,6 @@ import threading
 import time
 from collections.abc import Callable
 
-from common.bus import Bus
 from common.krc import KrcConfig, KrcController, RobotStateData, Verdict, next_cycle
 from common.messages import Command, Reply, RobotCorrection, RobotState
 from services._common import add_bus_arguments
@@ -57,6 +56,7 @@ from services.adapter_shared import (
     sleep_until,
     wait_for_services,
 )
+from services.bus import Bus
 
 log = logging.getLogger("robot-adapter")
 APPLIED = (Verdict.ACCEPTED, Verdict.CLAMPED)

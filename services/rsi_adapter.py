@@ -27,7 +27,6 @@ import threading
 import time
 from collections.abc import Callable
 
-from common.bus import Bus, RateLimitedLog
 from common.errors import ConfigError, UserError
 from common.krc import DEFAULT_START_POSE_MM_DEG, KrcConfig
 from common.krc.rsi import MAX_PACKET_BYTES, RobPacket, RobReceiver, RsiPacketError, RsiSensor
@@ -43,6 +42,7 @@ from services.adapter_shared import (
     shutdown_reason,
     wait_for_services,
 )
+from services.bus import Bus, RateLimitedLog
 
 log = logging.getLogger("robot-adapter")
 

@@ -26,7 +26,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from common.bus import Bus
 from common.fusion import StateFilter
 from common.messages import Command, Reply, RobotState, SimScene, SimTruth
 from common.sim import SimCell
@@ -37,6 +36,7 @@ from services._common import (
     setup_logging,
 )
 from services.adapter_shared import add_wait_arguments, check_wait_args, wait_for_services
+from services.bus import Bus
 from services.cellconfig import add_config_argument, load_cell_config
 
 log = logging.getLogger("sim-world")

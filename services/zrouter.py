@@ -12,13 +12,13 @@ import argparse
 import dataclasses
 import logging
 
-from common.bus import open_session
 from services._common import (
     add_bus_arguments,
     bus_config_from_args,
     install_signal_handlers,
     setup_logging,
 )
+from services.bus import open_session
 
 log = logging.getLogger("zenoh-router")
 

@@ -11,10 +11,10 @@ from collections.abc import Iterator
 import msgpack
 import pytest
 
-from common.bus import Bus, BusConfig, RateLimitedLog
 from common.errors import ConfigError, UserError
 from common.messages import CameraCorner, Command, Reply, RobotCorrection, RobotState
 from services._common import add_bus_arguments, bus_config_from_args
+from services.bus import Bus, BusConfig, RateLimitedLog
 
 pytestmark = pytest.mark.integration
 TIMEOUT_S = 10.0

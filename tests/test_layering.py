@@ -26,11 +26,9 @@ FORBIDDEN_CALLS = {  # fully qualified, after resolving the module's imports
     "cv2.imread", "cv2.imwrite", "cv2.VideoCapture", "cv2.VideoWriter", "cv2.imshow",
 }
 FORBIDDEN_METHODS = {"read_text", "write_text", "read_bytes", "write_bytes", "tofile"}
-ALLOWED = {
-    "bus.py": "the bus layer: the Zenoh session, its config files and the clock that stamps "
-              "messages",
-}
-"""Modules of common/ (path relative to common/) that may do I/O, each with the reason."""
+ALLOWED: dict[str, str] = {}
+"""Modules of common/ (path relative to common/) that may do I/O, each with the reason: none.
+The Zenoh layer lives in services/bus.py."""
 
 
 def _aliases(tree: ast.AST) -> dict[str, str]:

@@ -484,7 +484,7 @@ def test_rogues_without_the_servo_certificate_never_move_the_robot(cell):
 # -- the helper processes (python -m tests.test_multihost driver|rogue) --------------------------
 
 def _bus_config(args: argparse.Namespace):
-    from common.bus import BusConfig
+    from services.bus import BusConfig
 
     return BusConfig(listen=tuple(args.listen), connect=tuple(args.connect),
                      config_file=args.zenoh_config)
@@ -492,7 +492,7 @@ def _bus_config(args: argparse.Namespace):
 
 def _driver(args: argparse.Namespace) -> None:
     """Answer requests from stdin on a client bus (CellRun's client half)."""
-    from common.bus import Bus
+    from services.bus import Bus
     from services.cellrun import CellRun, Watch
 
     client = CellRun.__new__(CellRun)  # the client half only: the launchers run elsewhere

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from common.bus import Bus, BusConfig, poll_until
 from common.messages import RobotState
+from services.bus import Bus, BusConfig, poll_until
 from services.recorder import read_recording
 from tests.test_recorder import TIMEOUT_S, free_endpoint, start_recorder
 

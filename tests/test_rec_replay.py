@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from common.bus import Bus, BusConfig, poll_until
+from services.bus import Bus, BusConfig, poll_until
 from services.recorder import read_recording
 from tests.test_recorder import free_endpoint, start_recorder, stop
 

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from common.bus import Bus, BusConfig, poll_until
 from common.messages import CameraCorner, RobotState, TrainSample
+from services.bus import Bus, BusConfig, poll_until
 from services.recorder import KeyStats, McapFile, peek_stamp, read_recording
 
 ROOT = Path(__file__).resolve().parents[1]

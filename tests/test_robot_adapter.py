@@ -21,10 +21,10 @@ from pathlib import Path
 
 import pytest
 
-from common.bus import Bus, BusConfig
 from common.krc import DEFAULT_START_POSE_MM_DEG, KrcConfig, KrcController
 from common.messages import Command, RobotCorrection, RobotState
 from services.adapter_shared import CorrectionStream
+from services.bus import Bus, BusConfig
 from services.cellrun import stop_process_group
 from services.robot_adapter import Adapter, BusSide
 
@@ -256,7 +256,7 @@ def test_status_command_reports_counters_and_timing(adapter):
 # -- the correction inbox, in process (a stand-in bus: no session, no clock) -------------------
 
 class StandInBus:
-    """Just enough of :class:`common.bus.Bus` for a BusSide: states sent are kept."""
+    """Just enough of :class:`services.bus.Bus` for a BusSide: states sent are kept."""
 
     def __init__(self) -> None:
         self.rejects: dict[str, int] = {}

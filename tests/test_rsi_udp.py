@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from common.bus import Bus, BusConfig
 from common.krc.rsi import RobPacket, format_rob, format_sen, parse_rob, parse_sen
 from common.messages import Command, RobotCorrection, RobotState
+from services.bus import Bus, BusConfig
 from services.cellrun import stop_process_group
 from tests.test_robot_adapter import closed_at_end, free_port
 

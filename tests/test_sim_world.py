@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.bus import Bus, BusConfig
 from common.krc import DEFAULT_START_POSE_MM_DEG
 from common.messages import Command, RobotState, SimScene, SimTruth
 from common.sim import SimCell
+from services.bus import Bus, BusConfig
 from services.cellrun import stop_process_group
 from services.sim_world import World
 from tests.test_robot_adapter import free_port

@@ -34,8 +34,8 @@ from mcap.reader import make_reader
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from common.bus import Bus, BusConfig  # noqa: E402
 from common.messages import RobotCorrection, RobotState  # noqa: E402
+from services.bus import Bus, BusConfig  # noqa: E402
 from tests.benchmarks.report import markdown_table, write_section  # noqa: E402
 
 TIMEOUT_S = 10.0

@@ -42,8 +42,8 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))  # run as a script: make `tests` importable
 
-from common.bus import Bus, BusConfig  # noqa: E402
 from common.messages import Command, RobotCorrection, RobotState  # noqa: E402
+from services.bus import Bus, BusConfig  # noqa: E402
 from tests.benchmarks.report import markdown_table, write_section  # noqa: E402
 
 CYCLE_MS = 12.0

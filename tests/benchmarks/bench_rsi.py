@@ -39,9 +39,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))  # run as a script: make `tests` importable
 
-from common.bus import Bus, BusConfig  # noqa: E402
 from common.krc.rsi import RobPacket, SenPacket, format_rob, parse_sen  # noqa: E402
 from common.messages import Command, RobotCorrection, RobotState  # noqa: E402
+from services.bus import Bus, BusConfig  # noqa: E402
 from services.cellrun import CellRun, CellSpec, stop_process_group  # noqa: E402
 from tests.benchmarks.report import markdown_table, write_section  # noqa: E402
 
