@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from common.vision.edges import EdgePoints, Line, detect_lines, edge_points
+from common.vision.lens import LensStats, RadialLens, edge_normal_equations, long_edge_equations
 from common.vision.subpixel import (
     GUARD_SAMPLES,
     EdgeSamples,
@@ -56,6 +57,16 @@ class ExtractorParams:
 
     ``polarity``: "dark" if the wedge of the corner (the opening) is darker than its
     surroundings, "bright" if brighter, "any" to accept either.
+
+    ``lens_k``: the lens's radial distortion as the dimensionless division-model coefficient
+    about the image centre (:class:`common.vision.lens.RadialLens`; ~0.011 for the sim's
+    default lens), when known, e.g. from :func:`common.vision.lens.calibrate` or a
+    :class:`~common.vision.tracker.CornerTracker`'s ``lens_k``; the edges are then straight
+    lines through the undistorted samples. None (default): straight image edges, except that
+    with ``lens_from_frame`` a whole-frame search estimates ``k`` from the frame's own two edges
+    sampled out to ``lens_edge_px`` (:func:`common.vision.lens.long_edge_equations`) and uses
+    it if its standard error is at most ``lens_max_stderr``. A window search never estimates
+    it (a window's ~150 px of edge pin ``k`` only to ~200 %).
     """
 
     polarity: str = "any"
@@ -82,6 +93,10 @@ class ExtractorParams:
     min_edge_samples: int = 15
     full_frame_scale: int = 4
     refine_window_px: int = 320
+    lens_k: float | None = None
+    lens_from_frame: bool = True
+    lens_edge_px: float = 700.0
+    lens_max_stderr: float = 0.003
 
     def __post_init__(self) -> None:
         if self.polarity not in POLARITIES:
@@ -90,10 +105,13 @@ class ExtractorParams:
             raise ValueError(f"edge_model must be 'line' or 'quadratic', got {self.edge_model!r}")
         positive = ("smooth_sigma_px", "canny_low", "canny_high", "theta_step_deg",
                     "rho_step_px", "inlier_px", "profile_half_width_px", "max_ray_px",
-                    "min_contrast")
+                    "min_contrast", "lens_edge_px", "lens_max_stderr")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"ExtractorParams.{name} must be > 0, got {getattr(self, name)}")
+        if self.lens_k is not None and not abs(self.lens_k) <= 0.5:
+            raise ValueError(f"ExtractorParams.lens_k must be in [-0.5, 0.5] (dimensionless "
+                             f"division coefficient) or None, got {self.lens_k}")
         if self.canny_low > self.canny_high:
             raise ValueError("ExtractorParams.canny_low must not exceed canny_high")
         if not 0 < self.min_corner_angle_deg < 90:
@@ -181,7 +199,9 @@ class CornerFit:
     the corner along the ray (the straight part, the rounded tip left out), ``rms_px[k]`` the
     robust fit's RMS residual, ``n_points[k]`` samples used, ``edge_contrast[k]`` their median
     grey-level step, ``outlier_share[k]`` the share of samples with Tukey weight < 0.5;
-    ``contrast`` the median step over both edges; ``polarity`` of the wedge ("dark", "bright").
+    ``contrast`` the median step over both edges; ``polarity`` of the wedge ("dark", "bright");
+    ``lens_equations`` each edge's plumb-line ``(N, D)`` for the lens coefficient when asked for
+    (:func:`common.vision.lens.edge_normal_equations`), else None.
     """
 
     corner: np.ndarray
@@ -194,6 +214,7 @@ class CornerFit:
     outlier_share: tuple[float, float]
     contrast: float
     polarity: str = ""
+    lens_equations: tuple[tuple[float, float], tuple[float, float]] | None = None
 
     def shifted(self, offset_px: np.ndarray) -> CornerFit:
         """The same fit with the corner moved by ``offset_px`` (2,) (e.g. crop -> image)."""
@@ -331,8 +352,8 @@ def _start_px(ray_dir: np.ndarray, other_dir: np.ndarray, p: ExtractorParams) ->
 
 def _fit_ray(img: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray, normal: np.ndarray,
              t_px: np.ndarray, p: ExtractorParams, *, find_tip: bool):
-    """Sub-pixel samples at ``t_px`` along one ray (the rounded tip left out if ``find_tip``)
-    and their robust line; None if fewer than ``min_edge_samples`` remain."""
+    """Sub-pixel samples at ``t_px`` along one ray (the rounded tip left out if ``find_tip``);
+    None if fewer than ``min_edge_samples`` remain."""
     s = sample_edge(img, corner, ray_dir, normal, t_px, half_width_px=p.profile_half_width_px,
                     step_px=1.0, min_contrast=p.min_contrast)
     if find_tip and len(s.t_px) >= p.min_edge_samples:
@@ -340,16 +361,61 @@ def _fit_ray(img: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray, normal: n
         s = EdgeSamples(s.xy[keep], s.t_px[keep], s.contrast[keep])
     if len(s.t_px) < p.min_edge_samples:
         return None
-    return s, robust_line_fit(s.xy)
+    return s
+
+
+def _lens_tangent(lens: RadialLens, corner_u: np.ndarray, corner_d: np.ndarray,
+                  direction_u: np.ndarray) -> np.ndarray:
+    """Unit direction (2,) in distorted px at ``corner_d`` of the image of the undistorted
+    line through ``corner_u`` along ``direction_u`` (a 16 px chord of its distorted image)."""
+    v = lens.distort(corner_u + 16.0 * direction_u) - corner_d
+    return v / np.linalg.norm(v)
+
+
+def _edge_lines(samples: Sequence[EdgeSamples], corner: np.ndarray, p: ExtractorParams,
+                lens: RadialLens | None):
+    """Robust lines through each edge's samples (in undistorted px if ``lens``), the corner as
+    their intersection (mapped back to distorted px) and the edges' unit directions at it
+    (distorted px), or a reason. Returns ``(corner, directions, fits)``."""
+    pts = [s.xy if lens is None else lens.undistort(s.xy) for s in samples]
+    fits = [robust_line_fit(q) for q in pts]
+    c_u = corner if lens is None else lens.undistort(corner)
+    degree = 2 if p.edge_model == "quadratic" else 1
+    (q1, e1), (q2, e2) = (tangent_at_corner(f, q, c_u, degree) for q, f in zip(pts, fits,
+                                                                                strict=True))
+    new = intersect_lines(q1, e1, q2, e2)
+    if new is None:
+        return "edges-parallel"
+    if lens is None:
+        return new, [f.direction for f in fits], fits
+    try:
+        new_d = lens.distort(new)
+        dirs = [_lens_tangent(lens, new, new_d, f.direction) for f in fits]
+    except ValueError:
+        return "no-corner"
+    return new_d, dirs, fits
+
+
+def _lens_equations(lens: RadialLens, samples: Sequence[EdgeSamples],
+                    fits) -> tuple[tuple[float, float], ...]:
+    """Each edge's plumb-line normal equations ``(N, D)`` (:mod:`common.vision.lens`)."""
+    return tuple(edge_normal_equations(lens, s.xy, np.array([-f.direction[1], f.direction[0]]),
+                                       f.residuals_px, s.t_px, f.weights)
+                 for s, f in zip(samples, fits, strict=True))
 
 
 def refine_pass(img: np.ndarray, corner: np.ndarray, directions: Sequence[np.ndarray],
                 normals: Sequence[np.ndarray], t_px: Sequence[np.ndarray], p: ExtractorParams, *,
-                find_tip: bool) -> CornerFit | str:
+                find_tip: bool, lens: RadialLens | None = None,
+                lens_equations: bool = False) -> CornerFit | str:
     """One sub-pixel pass over both edges: sample each ray ``corner + t directions[k]`` at
     ``t_px[k]`` across ``normals[k]`` in ``img`` (H, W) float32, fit a robust line to each and
     intersect them (the tangents at the corner if ``edge_model`` is "quadratic").
 
+    ``lens`` (in ``img``'s px): the lines are fitted to the undistorted samples and their
+    intersection mapped back (:mod:`common.vision.lens`); ``lens_equations``: also each edge's
+    plumb-line normal equations for the lens coefficient (``CornerFit.lens_equations``; needs
+    ``lens``, ``k = 0`` for a lens not yet known).
     Returns the :class:`CornerFit` (directions re-oriented away from the corner, normals
     dark -> bright, ``t_range_px`` of the samples used, measured from ``corner``), or a reason.
     """
@@ -357,37 +423,38 @@ def refine_pass(img: np.ndarray, corner: np.ndarray, directions: Sequence[np.nda
            for k in range(2)]
     if out[0] is None or out[1] is None:
         return "few-points"
-    degree = 2 if p.edge_model == "quadratic" else 1
-    (q1, e1), (q2, e2) = (tangent_at_corner(f, s.xy, corner, degree) for s, f in out)
-    new = intersect_lines(q1, e1, q2, e2)
-    if new is None:
-        return "edges-parallel"
-    dirs = tuple(f.direction if np.dot(f.direction, d) > 0 else -f.direction
-                 for (_, f), d in zip(out, directions, strict=True))
+    lines = _edge_lines(out, corner, p, lens)
+    if isinstance(lines, str):
+        return lines
+    new, fdirs, fits = lines
+    dirs = tuple(f if np.dot(f, d) > 0 else -f for f, d in zip(fdirs, directions, strict=True))
     perps = [np.array([-d[1], d[0]]) for d in dirs]
     norms = tuple(q if np.dot(q, n) >= 0 else -q for q, n in zip(perps, normals, strict=True))
     return CornerFit(
         corner=new, directions=dirs, normals=norms,
-        t_range_px=tuple((float(s.t_px[0]), float(s.t_px[-1])) for s, _ in out),
-        rms_px=tuple(f.rms_px for _, f in out), n_points=tuple(len(s.t_px) for s, _ in out),
-        edge_contrast=tuple(median_1d(s.contrast) for s, _ in out),
-        outlier_share=tuple(float(np.mean(f.weights < 0.5)) for _, f in out),
-        contrast=median_1d(np.concatenate([out[0][0].contrast, out[1][0].contrast])))
+        t_range_px=tuple((float(s.t_px[0]), float(s.t_px[-1])) for s in out),
+        rms_px=tuple(f.rms_px for f in fits), n_points=tuple(len(s.t_px) for s in out),
+        edge_contrast=tuple(median_1d(s.contrast) for s in out),
+        outlier_share=tuple(float(np.mean(f.weights < 0.5)) for f in fits),
+        contrast=median_1d(np.concatenate([out[0].contrast, out[1].contrast])),
+        lens_equations=_lens_equations(lens, out, fits) if lens_equations and lens else None)
 
 
-def _refine(img: np.ndarray, cand: _Candidate, p: ExtractorParams) -> CornerFit | str:
+def _refine(img: np.ndarray, cand: _Candidate, p: ExtractorParams,
+            lens: RadialLens | None) -> CornerFit | str:
     """Sub-pixel localisation of both rays and their intersection, in two passes: the first
     from the Hough lines finds the straight parts, the second re-samples them around the
-    refined lines."""
+    refined lines (``lens`` in ``img``'s px: see :func:`refine_pass`)."""
     dirs = [r.direction for r in cand.rays]
     t = [np.arange(_start_px(dirs[k], dirs[1 - k], p),
                    min(cand.rays[k].far_px + 2.0, p.max_ray_px)) for k in range(2)]
     fit = refine_pass(img, cand.corner, dirs, [r.line.normal for r in cand.rays], t, p,
-                      find_tip=True)
+                      find_tip=True, lens=lens)
     if isinstance(fit, str):
         return fit
     t = [np.arange(t0, t1 + 1.0) for t0, t1 in fit.t_range_px]
-    fit = refine_pass(img, fit.corner, fit.directions, fit.normals, t, p, find_tip=False)
+    fit = refine_pass(img, fit.corner, fit.directions, fit.normals, t, p, find_tip=False,
+                      lens=lens, lens_equations=lens is not None)
     return fit if isinstance(fit, str) else replace(fit, polarity=cand.polarity)
 
 
@@ -444,23 +511,65 @@ def clip_window(window: tuple[int, int, int, int], shape_hw: tuple[int, int]) ->
     return x0, y0, x1 - x0, y1 - y0
 
 
+def _frame_lens(img: np.ndarray, fit: CornerFit, p: ExtractorParams, lens: RadialLens | None):
+    """The long-edge equations of ``fit`` (full-image px) in the whole frame ``img`` through
+    ``lens`` (``k = 0`` if None) and, when no lens was given, the frame's own lens estimate
+    (None if its standard error exceeds ``p.lens_max_stderr`` or ``|k| > 0.25``)."""
+    H, W = img.shape
+    eqs = frame_lens_equations(img.astype(np.float32), fit, lens or RadialLens.for_image(
+        0.0, (W, H)), p)
+    if lens is not None:
+        return eqs, None
+    stats = LensStats()
+    for eq in eqs:
+        stats = stats.add(*eq)
+    k = stats.estimate(p.lens_max_stderr)
+    return eqs, (RadialLens.for_image(k, (W, H)) if k is not None and abs(k) <= 0.25 else None)
+
+
 def _extract_in_window(img: np.ndarray, window: tuple[int, int, int, int],
-                       p: ExtractorParams, search: str) -> tuple[CornerResult, CornerFit | None]:
+                       p: ExtractorParams, search: str, lens: RadialLens | None,
+                       frame_equations: bool = False) -> tuple[CornerResult, CornerFit | None]:
+    """The window path (``lens`` full-image px). ``frame_equations`` (whole-frame searches):
+    the fit carries its edges' long-edge equations in the whole frame instead of the
+    window's; without a lens, the frame's own estimate refines the corner once more."""
     win = clip_window(window, img.shape)
     x0, y0, w, h = win
     crop = img[y0:y0 + h, x0:x0 + w]
     cand = find_candidate(crop, p)
     if isinstance(cand, str):
         return CornerResult.invalid(cand, search=search), None
-    fit = _refine(crop.astype(np.float32), cand, p)
+    crop_f = crop.astype(np.float32)
+    fit = _refine(crop_f, cand, p, None if lens is None else lens.shifted((x0, y0)))
+    if frame_equations and not isinstance(fit, str):
+        eqs, own = _frame_lens(img, fit.shifted((x0, y0)), p, lens)
+        if own is not None:
+            fit = _refine(crop_f, cand, p, own.shifted((x0, y0)))
+        fit = fit if isinstance(fit, str) else replace(fit, lens_equations=eqs)
     if isinstance(fit, str):
         return CornerResult.invalid(fit, search=search), None
     res = corner_result(fit, win, p, search)
     return res, (fit.shifted((x0, y0)) if res.valid else None)
 
 
-def _extract_full(img: np.ndarray, p: ExtractorParams) -> tuple[CornerResult, CornerFit | None]:
-    """Coarse pair on the reduced image, then the window path at full resolution around it."""
+def frame_lens_equations(image_f32: np.ndarray, fit: CornerFit, lens: RadialLens,
+                         p: ExtractorParams,
+                         max_edge_px: float | None = None) -> tuple[tuple[float, float], ...]:
+    """The plumb-line equations of ``fit``'s two edges (full-image px) sampled from their
+    straight parts out to ``max_edge_px`` (default ``p.lens_edge_px``) in the whole frame
+    ``image_f32`` (H, W) float32 (:func:`common.vision.lens.long_edge_equations`)."""
+    return tuple(long_edge_equations(
+        image_f32, fit.corner, fit.directions, fit.normals,
+        (fit.t_range_px[0][0], fit.t_range_px[1][0]), lens,
+        half_width_px=p.profile_half_width_px, min_contrast=p.min_contrast,
+        min_samples=p.min_edge_samples,
+        max_edge_px=p.lens_edge_px if max_edge_px is None else max_edge_px))
+
+
+def _extract_full(img: np.ndarray, p: ExtractorParams, lens: RadialLens | None,
+                  equations: bool = False) -> tuple[CornerResult, CornerFit | None]:
+    """Coarse pair on the reduced image, then the window path at full resolution around it
+    (with the long-edge lens equations, :func:`_extract_in_window`)."""
     f = p.full_frame_scale
     H, W = img.shape
     small = img if f == 1 else cv2.resize(img, (W // f, H // f), interpolation=cv2.INTER_AREA)
@@ -470,18 +579,33 @@ def _extract_full(img: np.ndarray, p: ExtractorParams) -> tuple[CornerResult, Co
     cx, cy = (cand.corner + 0.5) * f - 0.5
     half = p.refine_window_px // 2
     window = (int(cx) - half, int(cy) - half, p.refine_window_px, p.refine_window_px)
-    return _extract_in_window(img, window, p, "full")
+    frame_eqs = p.lens_from_frame if lens is None else equations
+    return _extract_in_window(img, window, p, "full", lens, frame_eqs)
+
+
+def image_lens(image_hw: tuple[int, int], p: ExtractorParams,
+               lens: RadialLens | None = None) -> RadialLens | None:
+    """The lens to correct with: ``lens`` if given, else ``p.lens_k`` centred on the image
+    (full-image px), else None (straight edges)."""
+    if lens is not None or p.lens_k is None:
+        return lens
+    return RadialLens.for_image(p.lens_k, (image_hw[1], image_hw[0]))
 
 
 def locate_corner(image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
-                  params: ExtractorParams | None = None) -> tuple[CornerResult, CornerFit | None]:
+                  params: ExtractorParams | None = None, lens: RadialLens | None = None,
+                  lens_equations: bool = False) -> tuple[CornerResult, CornerFit | None]:
     """:func:`extract_corner` plus the sub-pixel geometry of a valid result (full-image px),
-    None when invalid: the seed of the tracker's fast path."""
+    None when invalid: the seed of the tracker's fast path. ``lens`` (full-image px) overrides
+    ``params.lens_k`` (the tracker's own estimate); ``lens_equations``: a whole-frame search
+    with a lens also returns its long edges' plumb-line equations in the fit (a window search
+    returns its short edges' whenever it has a lens; a frame's own estimate always does)."""
     img = check_image(image)
     p = params or ExtractorParams()
+    lens = image_lens(img.shape, p, lens)
     if window is None:
-        return _extract_full(img, p)
-    return _extract_in_window(img, window, p, "window")
+        return _extract_full(img, p, lens, lens_equations)
+    return _extract_in_window(img, window, p, "window", lens)
 
 
 def extract_corner(image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
@@ -490,6 +614,7 @@ def extract_corner(image: np.ndarray, *, window: tuple[int, int, int, int] | Non
 
     ``window`` ``(x0, y0, w, h)`` px restricts the search (clipped to the image); without it
     the whole frame is searched coarse-to-fine. The result is in full-image px; see the module
-    docstring for the method and the reasons of invalid results.
+    docstring for the method and the reasons of invalid results. With ``params.lens_k`` the
+    edges are straightened through that lens first (:mod:`common.vision.lens`).
     """
     return locate_corner(image, window=window, params=params)[0]

@@ -32,7 +32,7 @@ from common.vision.corners import (
     corner_result,
     refine_pass,
 )
-from common.vision.subpixel import GUARD_SAMPLES
+from common.vision.subpixel import GUARD_SAMPLES, ray_samples_inside
 
 
 @dataclass(frozen=True)
@@ -68,28 +68,6 @@ class RefitChecks:
                      "max_shift_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RefitChecks.{name} must be > 0, got {getattr(self, name)}")
-
-
-def ray_samples_inside(corner: np.ndarray, direction: np.ndarray, normal: np.ndarray,
-                       t_range_px: tuple[float, float], size_wh: tuple[int, int],
-                       reach_px: float) -> np.ndarray:
-    """Distances ``t = t0, t0 + 1, ... <= t1`` (px) along ``corner + t direction`` whose profile
-    ``+- reach_px`` along ``normal`` lies inside a ``size_wh`` image: per axis ``i``,
-    ``reach |n_i| <= c_i + t d_i <= size_i - 1 - reach |n_i|``."""
-    t0, t1 = t_range_px
-    lo, hi = t0, t1
-    for i in range(2):
-        m = reach_px * abs(float(normal[i]))
-        a, b = m - corner[i], size_wh[i] - 1 - m - corner[i]
-        d = float(direction[i])
-        if abs(d) < 1e-12:
-            if a > 0 or b < 0:
-                return np.zeros(0)
-            continue
-        ta, tb = sorted((a / d, b / d))
-        lo, hi = max(lo, ta), min(hi, tb)
-    start = t0 + math.ceil(lo - t0 - 1e-9)
-    return np.arange(start, hi + 1e-9) if hi >= start else np.zeros(0)
 
 
 def _rejection(fit: CornerFit, seed: CornerFit, ref: CornerFit, n_requested: tuple[int, int],
