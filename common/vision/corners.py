@@ -543,8 +543,11 @@ def _extract_in_window(img: np.ndarray, window: tuple[int, int, int, int],
     fit = _refine(crop_f, cand, p, None if lens is None else lens.shifted((x0, y0)))
     if frame_equations and not isinstance(fit, str):
         eqs, own = _frame_lens(img, fit.shifted((x0, y0)), p, lens)
-        if own is not None:
-            fit = _refine(crop_f, cand, p, own.shifted((x0, y0)))
+        if own is not None:  # one more pass over the same straight parts, through the lens
+            t = [np.arange(t0, t1 + 1.0) for t0, t1 in fit.t_range_px]
+            fit = refine_pass(crop_f, fit.corner, fit.directions, fit.normals, t, p,
+                              find_tip=False, lens=own.shifted((x0, y0)))
+            fit = fit if isinstance(fit, str) else replace(fit, polarity=cand.polarity)
         fit = fit if isinstance(fit, str) else replace(fit, lens_equations=eqs)
     if isinstance(fit, str):
         return CornerResult.invalid(fit, search=search), None

@@ -32,6 +32,7 @@ from common.vision.corners import (
     corner_result,
     refine_pass,
 )
+from common.vision.lens import RadialLens
 from common.vision.subpixel import GUARD_SAMPLES, ray_samples_inside
 
 
@@ -94,14 +95,16 @@ def _rejection(fit: CornerFit, seed: CornerFit, ref: CornerFit, n_requested: tup
 
 def refit_corner(image: np.ndarray, window: tuple[int, int, int, int], seed: CornerFit,
                  anchor_px: np.ndarray, params: ExtractorParams, checks: RefitChecks, *,
-                 reference: CornerFit | None = None) -> tuple[CornerResult, CornerFit] | str:
+                 reference: CornerFit | None = None, lens: RadialLens | None = None,
+                 lens_equations: bool = False) -> tuple[CornerResult, CornerFit] | str:
     """Re-measure the seed's two edges in ``image`` (H, W) uint8 within ``window`` (x0, y0, w,
     h) px, the corner assumed at ``anchor_px`` (2,) full-image px.
 
     ``seed``: last frame's fit (its directions and normals start the pass and bound the turn);
     ``reference`` (default ``seed``): the fit of the last full search, whose straight parts
     (``t_range_px``), residuals and contrasts the result must match: checking against it, not
-    against last frame's, keeps a slow drift from creeping in frame by frame.
+    against last frame's, keeps a slow drift from creeping in frame by frame. ``lens``
+    (full-image px) and ``lens_equations``: as in :func:`~common.vision.corners.refine_pass`.
 
     Returns the valid result (``search`` "window") and its fit in full-image px, or the reason
     the fast path declines ("few-points", "moved", "points-lost", "outliers", "residual",
@@ -117,13 +120,15 @@ def refit_corner(image: np.ndarray, window: tuple[int, int, int, int], seed: Cor
     crop = img[y0:y0 + h, x0:x0 + w].astype(np.float32)
     anchor = np.asarray(anchor_px, float) - (x0, y0)
     reach = params.profile_half_width_px + GUARD_SAMPLES
+    crop_lens = None if lens is None else lens.shifted((x0, y0))
     corner, fit = anchor, seed
     for _ in range(2):  # the second pass only if the corner moved more than a pixel
         t = [ray_samples_inside(corner, fit.directions[k], fit.normals[k], ref.t_range_px[k],
                                 (w, h), reach) for k in range(2)]
         if min(len(tk) for tk in t) < params.min_edge_samples:
             return "few-points"
-        new = refine_pass(crop, corner, fit.directions, fit.normals, t, params, find_tip=False)
+        new = refine_pass(crop, corner, fit.directions, fit.normals, t, params, find_tip=False,
+                          lens=crop_lens, lens_equations=lens_equations)
         if isinstance(new, str):
             return new
         moved = float(np.hypot(*(new.corner - corner)))

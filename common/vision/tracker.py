@@ -5,6 +5,14 @@ corner tracker"; the tracker must say so rather than follow the glare).
 Per frame, cheapest first: the fast path re-measures last frame's two edges around the anchor
 (:mod:`common.vision.refit`, verified against them); if it declines, the window is searched
 (edges, Hough, pair tests); if that fails too, the whole frame.
+
+Lens self-calibration (plumb line, :mod:`common.vision.lens`): unless the extractor is given a
+known ``lens_k``, the tracker accumulates the plumb-line normal equations of the edges of its
+valid results (whole-frame searches: both edges out to the image border, which pin the lens in
+one frame; window searches and, every ``lens_every`` frames, the fast path: the window's edges)
+and, once the estimate's standard error is at most ``lens_max_stderr``, straightens the edges
+through it in every search and fast-path fit. Equations far from the running estimate (more
+than ``lens_gate`` combined standard errors) are dropped: a disturbed frame does not bend it.
 """
 
 from __future__ import annotations
@@ -15,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.vision.corners import CornerFit, CornerResult, ExtractorParams, locate_corner
+from common.vision.lens import LensStats, RadialLens
 from common.vision.refit import RefitChecks, refit_corner
 
 
@@ -29,6 +38,11 @@ class TrackerParams:
     lost and forgets its anchor (the next frame is searched whole with no jump test).
     ``fast_path``: re-measure the last valid frame's edges first (``refit`` says when that
     result is accepted); False searches the window every frame (the reference behaviour).
+    ``self_calibrate``: estimate the lens from the tracked edges when ``extractor.lens_k`` is
+    None (module docstring), used once its standard error is <= ``lens_max_stderr``;
+    ``lens_every``: the fast path adds its equations every this many frames (they cost ~20 us);
+    ``lens_gate``: equations farther than this many standard errors from the estimate are
+    dropped.
     """
 
     window_px: tuple[int, int] = (320, 320)
@@ -37,6 +51,10 @@ class TrackerParams:
     extractor: ExtractorParams = field(default_factory=ExtractorParams)
     fast_path: bool = True
     refit: RefitChecks = field(default_factory=RefitChecks)
+    self_calibrate: bool = True
+    lens_max_stderr: float = 0.002
+    lens_every: int = 4
+    lens_gate: float = 4.0
 
     def __post_init__(self) -> None:
         if len(self.window_px) != 2 or min(self.window_px) < 32:
@@ -45,6 +63,9 @@ class TrackerParams:
             raise ValueError(f"max_jump_px must be > 0 px, got {self.max_jump_px}")
         if self.max_misses < 1:
             raise ValueError(f"max_misses must be >= 1, got {self.max_misses}")
+        if not self.lens_max_stderr > 0 or self.lens_every < 1 or not self.lens_gate > 0:
+            raise ValueError("TrackerParams: need lens_max_stderr > 0, lens_every >= 1 and "
+                             "lens_gate > 0")
 
 
 class CornerTracker:
@@ -54,7 +75,9 @@ class CornerTracker:
     whether the window ("window", the fast path included) or the whole frame ("full")
     produced it. Counters: ``n_window``, ``n_full`` (window and whole-frame attempts),
     ``n_fast`` (window results the fast path gave), ``n_jumps`` (results rejected as jumps);
-    ``fast_declined`` counts the fast path's reasons for handing over to the search.
+    ``fast_declined`` counts the fast path's reasons for handing over to the search;
+    ``lens_stats`` the accumulated plumb-line equations, ``lens_rejected`` the equations the
+    gate dropped, :attr:`lens_k` the lens in use (None: straight edges).
     """
 
     def __init__(self, params: TrackerParams | None = None) -> None:
@@ -68,6 +91,48 @@ class CornerTracker:
         self.fast_declined: dict[str, int] = {}
         self._seed: CornerFit | None = None  # last valid frame's fit
         self._reference: CornerFit | None = None  # the last search's fit
+        self.lens_stats = LensStats()
+        self.lens_rejected = 0
+        self._lens: RadialLens | None = None  # for the image size and lens_k last used
+        self._frames = 0
+
+    @property
+    def lens_k(self) -> float | None:
+        """The lens coefficient in use: the extractor's known ``lens_k``, else the estimate once
+        its standard error is <= ``lens_max_stderr`` (with ``self_calibrate``), else None."""
+        known = self.params.extractor.lens_k
+        if known is not None or not self.params.self_calibrate:
+            return known
+        return self.lens_stats.estimate(self.params.lens_max_stderr)
+
+    def _lens_for(self, image: np.ndarray, *, for_equations: bool) -> RadialLens | None:
+        """The lens to fit through (full-image px); with ``for_equations`` a ``k = 0`` lens
+        while there is none (equations need the image centre), else None."""
+        k = self.lens_k
+        if k is None and not (for_equations and self.params.self_calibrate):
+            return None
+        k = 0.0 if k is None else k
+        size = (image.shape[1], image.shape[0])
+        lens = self._lens
+        if lens is None or lens.k != k or lens.centre_px != ((size[0] - 1) / 2, (size[1] - 1) / 2):
+            lens = self._lens = RadialLens.for_image(k, size)
+        return lens
+
+    def _learn_lens(self, fit: CornerFit | None) -> None:
+        """Add ``fit``'s plumb-line equations to :attr:`lens_stats`, gated (class docstring)."""
+        if fit is None or fit.lens_equations is None or not self.params.self_calibrate \
+                or self.params.extractor.lens_k is not None:
+            return
+        st = self.lens_stats
+        for n, d in fit.lens_equations:
+            if d <= 0:
+                continue
+            if st.d > 0 and abs(n / d - st.n / st.d) > self.params.lens_gate * math.sqrt(
+                    1.0 / d + 1.0 / st.d):
+                self.lens_rejected += 1
+                continue
+            st = st.add(n, d)
+        self.lens_stats = st
 
     @property
     def lost(self) -> bool:
@@ -87,9 +152,12 @@ class CornerTracker:
     def _fast(self, image: np.ndarray, anchor: np.ndarray) -> CornerResult | None:
         """The fast path's result, or None (counted by reason) when it declines."""
         prm = self.params
+        learn = prm.self_calibrate and self._frames % prm.lens_every == 0
+        lens = self._lens_for(image, for_equations=learn)
         try:
             out = refit_corner(image, self._window(anchor), self._seed, anchor, prm.extractor,
-                               prm.refit, reference=self._reference)
+                               prm.refit, reference=self._reference, lens=lens,
+                               lens_equations=learn)
         except ValueError:  # the window fell off the image
             out = "outside-window"
         if isinstance(out, str):
@@ -110,14 +178,16 @@ class CornerTracker:
                     if res is not None:
                         return res
                 try:
-                    res, fit = locate_corner(image, window=self._window(anchor), params=ex)
+                    res, fit = locate_corner(image, window=self._window(anchor), params=ex,
+                                             lens=self._lens_for(image, for_equations=True))
                 except ValueError:  # the window fell off the image: search it whole
                     res, fit = CornerResult.invalid("outside-window"), None
                 if res.valid:
                     self._seed = self._reference = fit
                     return res
         self.n_full += 1
-        res, fit = locate_corner(image, params=ex)
+        res, fit = locate_corner(image, params=ex, lens=self._lens_for(image, for_equations=False),
+                                 lens_equations=True)
         self._seed = self._reference = fit
         return res
 
@@ -133,9 +203,11 @@ class CornerTracker:
                 self.n_jumps += 1
                 res = CornerResult.invalid("jump", search=res.search)
                 self._seed = self._reference = None
+        self._frames += 1
         if res.valid:
             self.last_valid_px = res.corner_px
             self.misses = 0
+            self._learn_lens(self._seed)
         else:
             self.misses += 1
             if self.misses >= self.params.max_misses:
