@@ -3,9 +3,18 @@ images without a corner, and disturbances (glare, streaks)."""
 
 import numpy as np
 import pytest
+from scipy.special import ndtr
 
 from common.vision import ExtractorParams, extract_corner
-from tests.vision_fixture import add_lamp, add_streaks, corner_image, finish
+from common.vision.lens import LensStats, RadialLens, edge_normal_equations
+from common.vision.subpixel import robust_line_fit
+from tests.vision_fixture import (
+    add_lamp,
+    add_streaks,
+    corner_image,
+    finish,
+    wedge_signed_distance_at,
+)
 
 WINDOW = (0, 0, 200, 160)  # the fixture's whole image
 
@@ -120,3 +129,82 @@ def test_bad_input_raises_with_a_message():
         extract_corner(img, window=(500, 500, 50, 50))
     with pytest.raises(ValueError, match="polarity"):
         ExtractorParams(polarity="grey")
+
+
+# --- the lens model (common.vision.lens) ---
+
+def test_division_lens_round_trips_and_is_the_identity_without_distortion():
+    lens = RadialLens.for_image(-0.02, (1024, 768))
+    pts = np.random.default_rng(0).uniform([0, 0], [1023, 767], (50, 2))
+    assert np.allclose(lens.distort(lens.undistort(pts)), pts, atol=1e-9)
+    assert np.allclose(lens.undistort(pts[0]), lens.undistort(pts)[0])
+    assert np.allclose(RadialLens.for_image(0.0, (1024, 768)).undistort(pts), pts)
+    assert lens.centre_px == (511.5, 383.5) and lens.radius_px == 640.0
+    shifted = lens.shifted((100, 50))
+    assert np.allclose(shifted.undistort(pts - (100, 50)), lens.undistort(pts) - (100, 50))
+
+
+def test_lens_and_its_params_validate():
+    with pytest.raises(ValueError, match="lens_k"):
+        ExtractorParams(lens_k=0.9)
+    with pytest.raises(ValueError, match=r"RadialLens\.k"):
+        RadialLens.for_image(float("nan"), (100, 100))
+    with pytest.raises(ValueError, match="fold"):
+        RadialLens.for_image(0.4, (100, 100)).distort(np.array([[500.0, 500.0]]))
+
+
+def _bent_line(lens, p0, direction, t):
+    """Distorted image (K, 2) of the straight undistorted line ``p0 + t direction``."""
+    return lens.distort(np.asarray(p0) + t[:, None] * np.asarray(direction))
+
+
+def _plumb_line_stats(truth, k0, rng):
+    """Plumb-line statistics at ``k0`` of three straight lines imaged through ``truth``."""
+    lens, stats = RadialLens.for_image(k0, (1024, 768)), LensStats()
+    for p0, d in [((100, 200), (0.96, 0.28)), ((600, 60), (-0.3, 0.95)),
+                  ((60, 700), (0.98, -0.2))]:
+        xy = _bent_line(truth, p0, d, np.arange(0, 600.0, 2.0))
+        xy = xy + rng.normal(0, 0.03, xy.shape)
+        fit = robust_line_fit(lens.undistort(xy))
+        n = np.array([-fit.direction[1], fit.direction[0]])
+        t = (xy - xy[0]) @ fit.direction
+        stats = stats.add(*edge_normal_equations(lens, xy, n, fit.residuals_px, t,
+                                                 fit.weights))
+    return stats
+
+
+def test_plumb_line_equations_recover_the_lens_from_bent_straight_lines():
+    """One linearised step from k0 = 0 lands within 10 % of the lens (the curvature is
+    linear in k to first order); re-linearising at the estimate converges from farther."""
+    truth = RadialLens.for_image(-0.012, (1024, 768))
+    rng = np.random.default_rng(1)
+    first = _plumb_line_stats(truth, 0.0, rng)
+    assert abs(first.estimate() - truth.k) < 0.1 * abs(truth.k), first
+    k = 0.02  # the wrong sign
+    for _ in range(3):
+        stats = _plumb_line_stats(truth, k, rng)
+        k = stats.estimate()
+    assert abs(k - truth.k) < 0.02 * abs(truth.k), k
+    assert stats.stderr < 0.02 * abs(truth.k)
+    assert stats.estimate(max_stderr=stats.stderr / 2) is None
+
+
+def test_a_known_lens_straightens_bent_edges_in_a_window():
+    """The fixture's wedge drawn through a barrel lens far from the image centre: straight
+    edges miss the corner, the known lens finds it."""
+    lens = RadialLens.for_image(-0.05, (1024, 768))
+    corner_u = np.array([880.0, 110.0])
+    x0, y0 = 780, 10
+    X, Y = np.meshgrid(np.arange(x0, x0 + 240.0), np.arange(y0, y0 + 200.0))
+    und = lens.undistort(np.stack([X.ravel(), Y.ravel()], 1)).reshape(*X.shape, 2)
+    sd = wedge_signed_distance_at(und - (x0, y0), corner_u - (x0, y0), 8.0, 100.0, 10.0)
+    img = finish(170.0 + (60.0 - 170.0) * ndtr(-sd / np.sqrt(1.2**2 + 1 / 12)), seed=3)
+    full = np.full((768, 1024), 170, np.uint8)
+    full[y0:y0 + 200, x0:x0 + 240] = img
+    truth = lens.distort(corner_u)
+    win = (x0, y0, 240, 200)
+    straight = extract_corner(full, window=win)
+    known = extract_corner(full, window=win, params=ExtractorParams(lens_k=lens.k))
+    assert straight.valid and known.valid
+    assert _err(known, truth) < 0.1
+    assert _err(known, truth) < 0.5 * _err(straight, truth), (known, straight)

@@ -1,10 +1,14 @@
 """The corner extractor and tracker on frames of the simulated cell (common.sim)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from common.sim import KINDS, SimCell, sample_disturbance
-from common.vision import CornerTracker, ExtractorParams, extract_corner
+from common.sim import KINDS, SimCell, SimCellConfig, sample_disturbance
+from common.sim.camera import Intrinsics
+from common.vision import CornerTracker, ExtractorParams, TrackerParams, extract_corner
+from common.vision.calibrate import calibrate_lens
 
 WINDOW_PX = 320
 
@@ -71,3 +75,79 @@ def test_each_disturbance_kind_rarely_gives_a_gross_error_claimed_valid(kind):
             assert res.reason and res.quality == 0.0
     assert gross <= 1
     assert good >= 10
+
+
+# --- lens self-calibration (plumb line): the sim's k1 is read here as ground truth only ---
+
+def _true_division_k(cell):
+    """The division coefficient that matches the sim's Brown k1 to first order:
+    ``k ~ k1 (R / f)^2`` (R half the image diagonal, f the focal length in px)."""
+    intr = cell.config.intrinsics
+    radius_px = np.hypot(intr.width_px, intr.height_px) / 2
+    return intr.k1 * (radius_px / intr.f_px) ** 2
+
+
+def _random_frames(cell, n, seed, camera=None):
+    rng = np.random.default_rng(seed)
+    nominal = np.asarray(cell.nominal_tool_pose_mm_deg, float)
+    for k in range(n):
+        pose = nominal + np.r_[rng.uniform(-10, 10, 3), rng.uniform(-2.5, 2.5, 3)]
+        yield cell.render(camera=camera or 1 + k % 4, tool_pose_mm_deg=pose,
+                          rng=np.random.default_rng(seed * 100 + k))
+
+
+def test_lens_calibration_from_whole_frames_finds_the_sims_lens():
+    cell = SimCell.default()
+    truth = _true_division_k(cell)
+    cal = calibrate_lens([f.image for f in _random_frames(cell, 4, seed=3, camera=2)])
+    assert cal.frames == 4 and cal.edges == 8
+    assert abs(cal.k - truth) < 0.15 * abs(truth), (cal, truth)
+    assert cal.stderr < 0.1 * abs(truth)
+
+
+def test_lens_calibration_of_a_distortion_free_cell_is_about_zero():
+    cell = SimCell(replace(SimCellConfig(), intrinsics=Intrinsics(k1=0.0, k2=0.0)))
+    cal = calibrate_lens([f.image for f in _random_frames(cell, 3, seed=4)])
+    assert abs(cal.k) < 0.1 * abs(_true_division_k(SimCell.default()))
+
+
+def _rms_px(frames, params):
+    errs = [np.hypot(*(extract_corner(f.image, params=params).corner_px - f.corner_px))
+            for f in frames]
+    return float(np.sqrt(np.mean(np.square(errs))))
+
+
+def test_whole_frame_search_straightens_the_edges_through_the_frames_own_lens():
+    """12 frames: the own-lens RMS is near the known lens's and well below the straight
+    edges' (the benchmark checks the 0.05 px target on 96 frames)."""
+    frames = list(_random_frames(SimCell.default(), 12, seed=5))
+    straight = _rms_px(frames, ExtractorParams(lens_from_frame=False))
+    own = _rms_px(frames, ExtractorParams())
+    known = _rms_px(frames, ExtractorParams(lens_k=_true_division_k(SimCell.default())))
+    assert own < 0.06 and known < 0.06 and own < known + 0.01, (own, known)
+    assert own < 0.85 * straight, (own, straight)
+
+
+def test_tracker_self_calibrates_the_lens_on_a_sequence_and_uses_it():
+    cell = SimCell.default()
+    truth = _true_division_k(cell)
+    nominal = np.asarray(cell.nominal_tool_pose_mm_deg, float)
+    trackers = {on: CornerTracker(TrackerParams(self_calibrate=on)) for on in (True, False)}
+    errs = {True: [], False: []}
+    for camera in (1, 2, 3, 4):
+        for tr in trackers.values():
+            tr.reset()
+        for k in range(12):
+            pose = nominal + np.r_[0.5 * k, -0.3 * k, 0.2 * k, 0, 0, 0.05 * k]
+            frame = cell.render(camera=camera, tool_pose_mm_deg=pose,
+                                rng=np.random.default_rng(10 * camera + k))
+            for on, tr in trackers.items():
+                res = tr.update(frame.image)
+                assert res.valid, res.reason
+                errs[on].append(np.hypot(*(res.corner_px - frame.corner_px)))
+    calibrated = trackers[True]
+    assert calibrated.lens_k is not None and trackers[False].lens_k is None
+    assert abs(calibrated.lens_k - truth) < 0.2 * abs(truth), (calibrated.lens_k, truth)
+    assert calibrated.lens_stats.stderr < 0.1 * abs(truth)
+    rms = {on: float(np.sqrt(np.mean(np.square(e)))) for on, e in errs.items()}
+    assert rms[True] < 0.05 and rms[True] < 0.9 * rms[False], rms

@@ -4,7 +4,7 @@ and the fast path (re-measuring last frame's edges) with its fallback to the sea
 import numpy as np
 import pytest
 
-from common.vision import CornerTracker, TrackerParams
+from common.vision import CornerTracker, ExtractorParams, TrackerParams
 from common.vision.refit import RefitChecks
 from tests.vision_fixture import add_streaks, corner_image, finish
 
@@ -119,3 +119,17 @@ def test_refit_checks_validate():
         RefitChecks(max_shift_px=0.0)
     with pytest.raises(ValueError, match="min_point_ratio"):
         RefitChecks(min_point_ratio=1.5)
+
+
+def test_lens_params_validate_and_a_known_lens_is_not_re_estimated():
+    with pytest.raises(ValueError, match="lens_every"):
+        TrackerParams(lens_every=0)
+    known = CornerTracker(TrackerParams(window_px=(160, 160),
+                                        extractor=ExtractorParams(lens_k=0.004)))
+    plain = _tracker()
+    for k in range(6):  # the fast path adds its equations every lens_every = 4 frames
+        frame = _frame((200.4 + k, 150.7), seed=k)
+        assert known.update(frame).valid and plain.update(frame).valid
+    assert known.lens_k == 0.004 and known.lens_stats.edges == 0
+    assert plain.lens_stats.edges > 2  # the first whole frame's edges, then frame 4's
+    assert plain.lens_k is not None and abs(plain.lens_k) < 0.003  # the fixture is not bent

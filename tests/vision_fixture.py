@@ -26,15 +26,21 @@ def wedge_signed_distance(shape_hw, corner_px, angle1_deg, angle2_deg, radius_px
     """Signed distance (H, W) px of each pixel centre to the rounded wedge (< 0 inside)."""
     h, w = shape_hw
     X, Y = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    return wedge_signed_distance_at(np.stack([X, Y], axis=-1), corner_px, angle1_deg,
+                                    angle2_deg, radius_px)
+
+
+def wedge_signed_distance_at(xy, corner_px, angle1_deg, angle2_deg, radius_px):
+    """Signed distance (...) px of the points ``xy`` (..., 2) to the rounded wedge."""
     d1, d2 = _unit(angle1_deg), _unit(angle2_deg)
     half = 0.5 * np.arccos(np.clip(np.dot(d1, d2), -1, 1))
     bis = (d1 + d2) / np.linalg.norm(d1 + d2)
     apex = np.asarray(corner_px, float) + radius_px / np.sin(half) * bis
-    P = np.stack([X - apex[0], Y - apex[1]], axis=-1)
+    P = np.asarray(xy, float) - apex
     n1 = np.array([-d1[1], d1[0]]) * np.sign(np.dot([-d1[1], d1[0]], d2))
     n2 = np.array([-d2[1], d2[0]]) * np.sign(np.dot([-d2[1], d2[0]], d1))
     depth = np.minimum(P @ n1, P @ n2)  # > 0 inside the inner wedge
-    dist = np.full(X.shape, np.inf)
+    dist = np.full(P.shape[:-1], np.inf)
     for d in (d1, d2):  # distance to each ray of the inner (shrunken) wedge
         t = np.clip(P @ d, 0, None)
         dist = np.minimum(dist, np.hypot(P[..., 0] - t * d[0], P[..., 1] - t * d[1]))
