@@ -91,7 +91,9 @@ class CameraConfig:
     ``trigger``: "cycle" (a frame for every robot state) or "rate" (``fps`` frames per
     second); ``capture_latency_cycles``: how many cycles old the pose is when the frame is
     exposed; ``window_px``: side of the tracker's search window; ``polarity``: "dark",
-    "bright" or "any" (the opening relative to the roof, for the extractor).
+    "bright" or "any" (the opening relative to the roof, for the extractor); ``nice``: the
+    workers' CPU niceness (0..19; frames have a cycle, the servo's and adapter's answers
+    have deadlines, so on a shared machine the cameras yield to them).
     """
 
     trigger: str = "cycle"
@@ -99,6 +101,7 @@ class CameraConfig:
     capture_latency_cycles: int = 0
     window_px: int = 320
     polarity: str = "any"
+    nice: int = 10
 
     def __post_init__(self) -> None:
         if self.trigger not in ("cycle", "rate"):
@@ -111,6 +114,9 @@ class CameraConfig:
             raise ConfigError("camera.window_px must be in [40, 1024]")
         if self.polarity not in ("dark", "bright", "any"):
             raise ConfigError("camera.polarity must be 'dark', 'bright' or 'any'")
+        if isinstance(self.nice, bool) or not isinstance(self.nice, int) \
+                or not 0 <= self.nice <= 19:
+            raise ConfigError(f"camera.nice = {self.nice!r}: must be an integer 0..19")
 
 
 @dataclass(frozen=True)

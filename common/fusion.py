@@ -23,6 +23,7 @@ import numpy as np
 
 from common.control import ServoConfig, ServoController
 from common.jacobian import JacobianModel, ModelRejected, build_model
+from common.pose import add_correction
 from common.training import Sample, Trainer, TrainingPlan
 
 MODES = ("idle", "train", "servo", "hold", "stopped")
@@ -113,8 +114,13 @@ class FusionCore:
         return self.mode
 
     def cycle(self, ipoc: int, features_px: np.ndarray, missing: int, rist_mm_deg: np.ndarray,
-              rsol_mm_deg: np.ndarray, robot_running: bool) -> CycleOutput:
-        """One robot cycle; ``missing``: how many cameras gave no valid corner."""
+              rsol_mm_deg: np.ndarray, robot_running: bool,
+              frames_ipoc: int | None = None) -> CycleOutput:
+        """The correction of robot cycle ``ipoc``; ``missing``: how many cameras gave no valid
+        corner. The features are those of the frames of ``frames_ipoc`` (default ``ipoc``;
+        ``ipoc - 1`` when the service answers ahead), taken at the pose ``rist_mm_deg``;
+        ``rsol_mm_deg`` is RSol as it will be in cycle ``ipoc`` (see
+        :func:`predicted_rsol_mm_deg`)."""
         self.counters.cycles += 1
         self.counters.missing_corners += int(missing)
         if not robot_running:
@@ -126,7 +132,8 @@ class FusionCore:
             self._robot_stopped = False
             self.mode = "idle"
         if self.mode == "train":
-            return self._train(ipoc, features_px, rist_mm_deg, rsol_mm_deg)
+            return self._train(ipoc, features_px, rist_mm_deg, rsol_mm_deg,
+                               ipoc if frames_ipoc is None else frames_ipoc)
         if self.mode == "servo":
             return self._servo(ipoc, features_px, rist_mm_deg, rsol_mm_deg)
         return CycleOutput(ipoc, np.zeros(6), self.mode, _residual(features_px, self.model))
@@ -150,10 +157,10 @@ class FusionCore:
         self.mode = "stopped"
         return CycleOutput(ipoc, np.zeros(6), "stopped", np.nan, "robot stopped")
 
-    def _train(self, ipoc: int, f: np.ndarray, rist: np.ndarray, rsol: np.ndarray
-               ) -> CycleOutput:
+    def _train(self, ipoc: int, f: np.ndarray, rist: np.ndarray, rsol: np.ndarray,
+               frames_ipoc: int) -> CycleOutput:
         assert self._trainer is not None
-        action = self._trainer.step(ipoc, f, rist, rsol)
+        action = self._trainer.step(frames_ipoc, f, rist, rsol)
         return CycleOutput(ipoc, action.rkorr_mm_deg, "train", _residual(f, self.model),
                            f"{action.phase}: {action.message}", tuple(action.samples),
                            action.progress, training_finished=action.done)
@@ -201,11 +208,25 @@ class FusionCore:
                                 created=created)
         except ModelRejected as exc:
             return TrainingOutcome(False, str(exc), exc.model, n)
+        except ValueError as exc:  # e.g. no valid frame at the nominal pose: f_d unknown
+            return TrainingOutcome(False, f"training data unusable: {exc}", None, n)
         self.model = model
         outliers = int(np.sum(model.n_rejected))
         return TrainingOutcome(True, f"model {self.task!r} trained from {n} samples: "
                                f"condition number {model.condition_number:.1f}, "
                                f"{outliers} outlier samples down-weighted", model, n)
+
+
+def predicted_rsol_mm_deg(rsol_mm_deg: np.ndarray, rkorr_mm_deg: np.ndarray) -> np.ndarray:
+    """RSol of cycle n+1 before its state exists: ``RSol(n) + RKorr(n)``.
+
+    The controller adds cycle n's accepted correction to RSol at the end of cycle n
+    (KRC_INTERFACE.md; :meth:`common.krc.KrcController.end_cycle`), so a servo that answers
+    cycle n+1 ahead, from the state and frames of cycle n, knows RSol(n+1) from what it sent
+    for n. A correction the controller refused or cut makes this off by that much for one
+    cycle only: the next state's RSol is the controller's own again.
+    """
+    return add_correction(np.asarray(rsol_mm_deg, float), np.asarray(rkorr_mm_deg, float))
 
 
 def _residual(f: np.ndarray, model: JacobianModel | None) -> float:

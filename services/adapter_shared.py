@@ -210,6 +210,11 @@ class InboxEntry:
     winner: bool
 
 
+AHEAD_CYCLES = 1
+"""A correction may come this many cycles before its state is published (the servo's
+pipelined answer, :mod:`services.fusion_servo`); further ahead it cannot be an answer."""
+
+
 class CorrectionInbox:
     """Thread-safe handoff of corrections from the Zenoh thread to the cycle loop.
 
@@ -217,9 +222,12 @@ class CorrectionInbox:
     (:class:`CorrectionStream`) wins; a later one for that ipoc is a duplicate
     (``duplicate``), one off the stream is ``out_of_stream``: neither replaces anything.
     One for a cycle not published yet (:meth:`open`) cannot be an answer: refused at once
-    (``ahead``). At most ``capacity`` entries are held; a full inbox drops a refused entry,
-    the farthest-future first (the newcomer when it is that one), and a winner only when
-    there is none, the oldest (``overflow``): the current cycle's winner is never pushed out.
+    (``ahead``), except the next cycle's: the fusion-servo computes cycle n's correction
+    from the frames of cycle n-1 and sends it as soon as they are in, usually before state n
+    (``AHEAD_CYCLES``; it waits here for its cycle). At most ``capacity`` entries are held;
+    a full inbox drops a refused entry, the farthest-future first (the newcomer when it is
+    that one), and a winner only when there is none, the oldest (``overflow``): the current
+    cycle's winner is never pushed out.
     """
 
     def __init__(self, capacity: int = 64, stream: CorrectionStream | None = None) -> None:
@@ -240,7 +248,7 @@ class CorrectionInbox:
             received_at_s: float) -> None:
         """A correction as it came (``seq``: its publisher's), judged and kept or counted."""
         with self._cv:
-            if ipoc > self._open_ipoc:
+            if ipoc > self._open_ipoc + AHEAD_CYCLES:
                 self.ahead += 1
                 return
             winner = self.stream.accept(ipoc, seq) and ipoc not in self._winners
@@ -287,11 +295,14 @@ class CorrectionInbox:
             return None
         return item.rkorr_mm_deg
 
-    def drain(self) -> list[InboxEntry]:
-        """Take everything, in ipoc order, each ipoc's winner before its refused entries."""
+    def drain(self, up_to_ipoc: int) -> list[InboxEntry]:
+        """Take everything for cycles up to ``up_to_ipoc`` (the one closing), in ipoc order,
+        each ipoc's winner before its refused entries; the next cycle's stay for it."""
         with self._cv:
-            entries = [*self._winners.values(), *self._others]
-            self._winners, self._others = {}, []
+            entries = [e for e in (*self._winners.values(), *self._others)
+                       if e.ipoc <= up_to_ipoc]
+            self._winners = {k: e for k, e in self._winners.items() if k > up_to_ipoc}
+            self._others = [e for e in self._others if e.ipoc > up_to_ipoc]
         return sorted(entries, key=lambda e: (e.ipoc, not e.winner))
 
     def wait_for(self, ipoc: int, timeout_s: float, stop: threading.Event) -> bool:

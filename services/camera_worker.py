@@ -6,7 +6,9 @@ by default; ``--source dir:PATH``, ``video:FILE`` or ``device:N`` for real image
 corner with the OpenCV extractor (:class:`common.vision.tracker.CornerTracker`) and publishes
 it with the IPOC of the robot state the frame was taken at. When it falls behind it skips to
 the newest robot state (counted, never queued up): a stale corner is worth nothing to a 12 ms
-loop.
+loop. In lockstep (simulated time) it takes every state in order instead: the cell waits.
+The worker runs at a lower CPU priority (``camera.nice``): its frames have a whole cycle
+(the servo answers ahead), the adapter's and the servo's answers have deadlines.
 
 Bad input: only robot states that continue the adapter's stream are taken
 (:class:`common.fusion.StateFilter`, as in the fusion-servo: a replayed, stale, far-future or
@@ -18,11 +20,15 @@ that fails to render or track gives an invalid corner, never a crash.
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import math
+import os
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from common.config import CellConfig
@@ -46,28 +52,39 @@ SCENE_RESYNC = 3
 
 
 class LatestSlot:
-    """The newest value put, handed out once (older ones are overwritten and counted)."""
+    """The newest value put, handed out once (older ones are overwritten and counted).
 
-    def __init__(self) -> None:
+    ``in_order(value)`` True marks a value that must not overwrite the ones before it (a
+    lockstep robot state: simulated time waits for every frame, so none may be skipped);
+    those are handed out oldest first, at most ``capacity`` kept.
+    """
+
+    def __init__(self, in_order: Callable[[object], bool] = lambda _v: False,
+                 capacity: int = 64) -> None:
         self._cv = threading.Condition()
-        self._value: object | None = None
+        self._values: collections.deque = collections.deque(maxlen=capacity)
+        self._in_order = in_order
         self.overwritten = 0
 
     def put(self, value: object) -> None:
         """Store ``value`` (from a Zenoh callback: never blocks for long)."""
         with self._cv:
-            if self._value is not None:
-                self.overwritten += 1
-            self._value = value
+            if self._values and not self._in_order(value):
+                self.overwritten += len(self._values)
+                self._values.clear()
+            self._values.append(value)
             self._cv.notify()
 
     def take(self, timeout_s: float) -> object | None:
-        """The newest value, or None after ``timeout_s``."""
+        """The value to work on next, or None after ``timeout_s``."""
         with self._cv:
-            if self._value is None:
+            if not self._values:
                 self._cv.wait(timeout_s)
-            value, self._value = self._value, None
-            return value
+            return self._values.popleft() if self._values else None
+
+
+def _is_lockstep(state: object) -> bool:
+    return isinstance(state, RobotState) and state.mode == "lockstep"
 
 
 @dataclass
@@ -154,7 +171,7 @@ class CameraWorker:
 
     def __init__(self, bus: Bus, pipeline: CornerPipeline, camera: int) -> None:
         self.bus, self.pipeline, self.camera = bus, pipeline, camera
-        self.states = LatestSlot()
+        self.states = LatestSlot(in_order=_is_lockstep)
         self.scenes = LatestSlot()
         self.scene_id = -1
         self.older_scene: tuple[int, int] = (-1, 0)  # (scene, times in a row) below ours
@@ -232,7 +249,9 @@ class CameraWorker:
 def run(args: argparse.Namespace) -> int:
     """Run one camera worker until SIGINT/SIGTERM."""
     setup_logging(args.log_level)
+    cv2.setNumThreads(1)  # one frame at a time per worker; see services.cli.SINGLE_THREAD_ENV
     cfg = load_cell_config(args.config)
+    os.nice(cfg.camera.nice)  # lower priority than the servo and the adapter (module doc)
     pipeline = make_pipeline(cfg, args.camera, args.source)
     trigger = args.trigger or cfg.camera.trigger
     fps = args.fps or cfg.camera.fps

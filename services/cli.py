@@ -20,6 +20,12 @@ from collections.abc import Sequence
 
 from common.errors import UserError
 
+SINGLE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""One math thread per service: the cell runs seven processes on two cores, each doing one
+cycle's work at a time; BLAS/OpenMP thread pools only add contention and CPU (measured: a
+camera worker's frame costs 3.4 ms of CPU with them, 2.8 ms without). Set before numpy loads;
+a value already in the environment wins."""
+
 # subcommand -> (module under `services`, one-line help); `ibvs --help` shows them in this order.
 COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("services.render", "render one simulated camera frame to a PNG"),
@@ -64,6 +70,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         _top_parser().print_help()
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
+    for var in SINGLE_THREAD_ENV:
+        os.environ.setdefault(var, "1")
     if name not in COMMANDS:
         print(f"ibvs: error: unknown command {name!r}; run `ibvs --help` for the list",
               file=sys.stderr)

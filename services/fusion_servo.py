@@ -1,11 +1,25 @@
 """``ibvs fusion-servo``: groups the corners of each cycle, trains J, servos the robot.
 
-Every ``robot/state`` opens a cycle. The four ``camera/N/corner`` of that IPOC are grouped
-(:class:`common.grouping.CornerGrouper`); the cycle is answered with one ``robot/correction``
-as soon as all four are in, or at the answer deadline with the corners that came (realtime:
-``--answer-budget-ms`` after the state arrived; lockstep: ``--lockstep-wait-s``, simulated
-time, so a loaded machine never changes the result). The mode machine
-(:class:`common.fusion.FusionCore`) decides the correction. ``servo/status`` goes out every
+The four ``camera/N/corner`` of each IPOC are grouped (:class:`common.grouping.CornerGrouper`)
+and every cycle is answered with one ``robot/correction``. Two ways to answer
+(``--answer``):
+
+* ``ahead`` (default, pipelined): cycle n's correction is computed from the state and the
+  frames of cycle n-1, with RSol(n) = RSol(n-1) + RKorr(n-1)
+  (:func:`common.fusion.predicted_rsol_mm_deg`), and sent as soon as the four corners of n-1
+  are in: usually before state n exists, so the adapter has it when its cycle starts and
+  the 12 ms deadline does not depend on how fast four cameras render and track on a busy
+  machine (they have a whole cycle). The price is one cycle more of feature latency, which
+  the lag compensation takes into account (it uses the pose the frames were taken at).
+  A correction not sent when state n arrives is sent at the latest ``--answer-budget-ms``
+  later, with the corners that came.
+* ``same-cycle``: cycle n's correction from the frames of cycle n, sent when its four
+  corners are in or ``--answer-budget-ms`` after state n (the paper's loop; it needs the
+  cameras to finish within the cycle).
+
+In lockstep both wait up to ``--lockstep-wait-s`` (simulated time: a loaded machine never
+changes the result). The mode machine (:class:`common.fusion.FusionCore`) decides the
+correction. ``servo/status`` goes out every
 cycle; training publishes ``train/sample`` per frame, ``train/progress`` and ``train/result``
 (with the model JSON) and saves the model to ``<model_dir>/<task>.json``.
 
@@ -38,8 +52,14 @@ import numpy as np
 
 from common.config import CellConfig
 from common.errors import UserError
-from common.fusion import CameraWatchdog, CycleOutput, FusionCore, StateFilter
-from common.grouping import CornerGrouper
+from common.fusion import (
+    CameraWatchdog,
+    CycleOutput,
+    FusionCore,
+    StateFilter,
+    predicted_rsol_mm_deg,
+)
+from common.grouping import CornerGrouper, GroupedFeatures
 from common.jacobian import JacobianModel, model_json
 from common.messages import (
     CameraCorner,
@@ -77,9 +97,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "<task.model_dir>/<task.name>.json of the cell config)")
     parser.add_argument("--estimator", choices=("gm", "gm-paper", "ls"), default=None,
                         help="how training fits J (default: the cell config's estimator)")
-    parser.add_argument("--answer-budget-ms", type=float, default=7.0,
+    parser.add_argument("--answer", choices=ANSWERS, default="ahead",
+                        help="ahead: cycle n's correction from the frames of cycle n-1, sent "
+                             "before state n when they are in (default); same-cycle: from "
+                             "the frames of cycle n")
+    parser.add_argument("--answer-budget-ms", type=float, default=6.0,
                         help="realtime: answer a cycle this long after its state at the "
-                             "latest, with the corners that came (default 7 ms of the 12)")
+                             "latest, with the corners that came (default 6 ms of the 12)")
     parser.add_argument("--lockstep-wait-s", type=float, default=2.0,
                         help="lockstep: wait this long for a cycle's four corners")
     parser.add_argument("--silent-after", type=int, default=5, metavar="N",
@@ -104,8 +128,16 @@ def make_core(cfg: CellConfig, model_path: Path, estimator: str | None) -> Fusio
                       sigma_px2=cfg.estimator.sigma_or_none, model=model)
 
 
+ANSWERS = ("ahead", "same-cycle")
+
+
 @dataclass
 class _Cycle:
+    """The next correction to send: for ``ipoc``, from ``state`` and its frames (the state
+    of ``ipoc - 1`` when answering ahead, of ``ipoc`` itself otherwise); ``deadline``
+    (monotonic s) is infinite until the answered cycle's own state arrived (realtime)."""
+
+    ipoc: int
     state: RobotState
     deadline: float
 
@@ -114,8 +146,13 @@ class FusionServo:
     """The service's wiring around :class:`FusionCore` (one thread runs :meth:`run`)."""
 
     def __init__(self, bus: Bus, core: FusionCore, model_path: Path, *, budget_s: float,
-                 lockstep_wait_s: float, recording: str | None, silent_after: int = 5) -> None:
+                 lockstep_wait_s: float, recording: str | None, silent_after: int = 5,
+                 answer: str = "ahead") -> None:
         self.bus, self.core, self.model_path = bus, core, model_path
+        self.ahead = answer == "ahead"
+        self.following: RobotState | None = None  # ahead: the state after self.cycle's
+        self.last_sent: tuple[int, np.ndarray] | None = None  # (ipoc, rkorr mm/deg)
+        self.dropped_answers = 0
         self.budget_s, self.lockstep_wait_s, self.recording = budget_s, lockstep_wait_s, recording
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.grouper = CornerGrouper(max_pending=32)
@@ -164,7 +201,8 @@ class FusionServo:
         """Every counter the status reports (loop thread only: it reads the watchdog's and the
         grouper's state; a ``status`` query answers from :attr:`last_counters`)."""
         return {**dataclasses.asdict(self.core.counters),
-                "late_answers": self.late_answers, "internal_errors": self.internal_errors,
+                "late_answers": self.late_answers, "dropped_answers": self.dropped_answers,
+                "internal_errors": self.internal_errors,
                 "bus_rejects": sum(self.bus.rejects.values()),
                 "stale_corners": self.grouper.counters.stale,
                 "duplicate_corners": self.grouper.counters.duplicate,
@@ -217,39 +255,98 @@ class FusionServo:
                             corner.reason):
             self.arrived.setdefault(corner.ipoc, set()).add(corner.camera)
 
+    def _wait_s(self, state: RobotState) -> float:
+        return self.lockstep_wait_s if state.mode == "lockstep" else self.budget_s
+
     def _new_state(self, state: RobotState) -> None:
+        """A state of the adapter's stream came: it sets a deadline or opens a cycle."""
+        if self.ahead:
+            self._new_state_ahead(state)
+            return
         if self.cycle is not None:  # a new state before we answered the last: answer now
             self.late_answers += 1
             self._answer()
-        wait = self.lockstep_wait_s if state.mode == "lockstep" else self.budget_s
-        self.cycle = _Cycle(state, time.monotonic() + wait)
+        self.cycle = _Cycle(state.ipoc, state, time.monotonic() + self._wait_s(state))
+
+    def _new_state_ahead(self, state: RobotState) -> None:
+        """State n. Its correction was sent ahead: the next one (n+1, from the state and
+        frames of n) is opened. It is still being waited for: it is due
+        ``--answer-budget-ms`` from now, and n+1 opens after it. Neither (the first state,
+        after lost states, a restarted adapter, or a cycle before whose frames did not
+        all come): n is answered from its own frames, as ``same-cycle`` would, and when
+        they all come the pipeline starts again (:meth:`_answer`). At start-up the cameras
+        may miss the first states; in lockstep a group that never completes would cost
+        ``--lockstep-wait-s`` every cycle, and answering without frames would let the
+        robot run ahead of the cameras."""
+        self._maybe_answer()  # one that is due goes out before a newer state is looked at
+        now, cycle = time.monotonic(), self.cycle
+        if cycle is not None and cycle.ipoc == state.ipoc:
+            cycle.deadline = min(cycle.deadline, now + self._wait_s(state))
+            self.following = state
+            return
+        if cycle is not None:  # its cycle went by, or no longer exists: never sent
+            self.dropped_answers += 1
+        if self.last_sent is not None and self.last_sent[0] == state.ipoc:
+            self._open_after(state)
+        else:
+            self.cycle, self.following = _Cycle(state.ipoc, state, now + self._wait_s(state)), None
+
+    def _open_after(self, state: RobotState) -> None:
+        """Ahead: the next correction to send is for the cycle after ``state``'s."""
+        deadline = (time.monotonic() + self.lockstep_wait_s if state.mode == "lockstep"
+                    else float("inf"))
+        self.cycle, self.following = _Cycle(state.ipoc + 1, state, deadline), None
 
     def _maybe_answer(self) -> None:
         cycle = self.cycle
         if cycle is None:
             return
         came = self.arrived.get(cycle.state.ipoc, set())
-        if set(self.watchdog.awaited()) <= came or time.monotonic() >= cycle.deadline:
+        if set(self.watchdog.awaited()) <= came:
+            self._answer()
+        elif time.monotonic() >= cycle.deadline:
+            self.late_answers += self.ahead  # same-cycle counts a state overtaking it
             self._answer()
 
     def _answer(self) -> None:
+        """Answer :attr:`cycle` from its state's frames. Ahead, a cycle answered from its
+        own frames that all came is followed at once by the next one from the same frames
+        (the pipeline starts); an ahead answer opens the next cycle if its state is here."""
         cycle, self.cycle = self.cycle, None
         assert cycle is not None
         s = cycle.state
         group = self.grouper.take(s.ipoc)
         self.watchdog.close()
         self.arrived = {i: cams for i, cams in self.arrived.items() if i > s.ipoc}
+        self._answer_cycle(cycle, group)
+        if not self.ahead:
+            return
+        if cycle.ipoc == s.ipoc and group.complete:
+            self._answer_cycle(_Cycle(s.ipoc + 1, s, cycle.deadline), group)
+        elif cycle.ipoc == s.ipoc + 1 and self.following is not None:
+            self._open_after(self.following)
+
+    def _answer_cycle(self, cycle: _Cycle, group: GroupedFeatures) -> None:
+        """Send the correction of ``cycle.ipoc`` from ``group`` (the frames of
+        ``cycle.state``) and publish what the core says about it."""
+        s = cycle.state
+        rsol = np.array(s.rsol)
+        if cycle.ipoc == s.ipoc + 1 and self.last_sent is not None \
+                and self.last_sent[0] == s.ipoc:
+            rsol = predicted_rsol_mm_deg(rsol, self.last_sent[1])
         try:
-            out = self.core.cycle(s.ipoc, group.features_px, len(group.missing),
-                                  np.array(s.rist), np.array(s.rsol), s.status == "running")
+            out = self.core.cycle(cycle.ipoc, group.features_px, len(group.missing),
+                                  np.array(s.rist), rsol, s.status == "running",
+                                  frames_ipoc=s.ipoc)
         except Exception as exc:  # never crash the loop, never send anything but zero then
             self.internal_errors += 1
-            log.exception("cycle %d failed; holding", s.ipoc)
+            log.exception("cycle %d failed; holding", cycle.ipoc)
             self.core.mode = "hold"
-            out = CycleOutput(s.ipoc, np.zeros(6), "hold", float("nan"),
+            out = CycleOutput(cycle.ipoc, np.zeros(6), "hold", float("nan"),
                               f"internal error: {type(exc).__name__}: {exc}"[:200])
-        self.correction.put(RobotCorrection(ipoc=s.ipoc, rkorr=tuple(map(float,
-                                                                         out.rkorr_mm_deg))))
+        rkorr = tuple(map(float, out.rkorr_mm_deg))
+        self.correction.put(RobotCorrection(ipoc=cycle.ipoc, rkorr=rkorr))
+        self.last_sent = (cycle.ipoc, np.array(rkorr))
         self._publish(out)
         if out.training_finished:
             self._finish_training()
@@ -318,7 +415,7 @@ def run(args: argparse.Namespace) -> int:
     with Bus(args.cell, "fusion-servo", bus_config_from_args(args)) as bus:
         service = FusionServo(bus, core, model_path, budget_s=args.answer_budget_ms / 1000.0,
                               lockstep_wait_s=args.lockstep_wait_s, recording=args.recording,
-                              silent_after=args.silent_after)
+                              silent_after=args.silent_after, answer=args.answer)
         log.info("fusion-servo: task %s, model %s", cfg.task.name,
                  model_path if core.model else "none yet (train first)")
         service.run(stop)

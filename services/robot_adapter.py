@@ -165,7 +165,7 @@ class Adapter(BusSide):
         """
         with self._lock:
             applied = False
-            for e in self.inbox.drain():
+            for e in self.inbox.drain(self.core.ipoc):
                 if not e.winner and e.ipoc == self.core.ipoc and not applied:
                     self.withheld += 1
                     continue

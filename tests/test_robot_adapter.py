@@ -348,7 +348,7 @@ def test_a_flood_of_other_cycles_never_pushes_out_this_cycles_correction():
     for k in range(1, 300):  # stale cycles, off the stream
         side._on_correction(correction(k % 4 + 1, 0, 2.0), "")
     assert side.inbox.take(5, deadline_s=float("inf")) == (0.5, 0.0, 0.0, 0.0, 0.0, 0.0)
-    assert side.inbox.ahead == 294
+    assert side.inbox.ahead == 293  # ipoc 6 (one ahead, seq 1) is the next cycle's answer
 
 
 def test_wait_for_holds_the_first_state_until_the_service_is_up():
