@@ -19,13 +19,15 @@ Pure: seeded, no clock, no files. The multiprocess demo is compared against this
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from common.control import ServoConfig, ServoController
+from common.fusion import predicted_rsol_mm_deg
 from common.jacobian import JacobianModel, ModelRejected, build_model
 from common.krc import KrcConfig, KrcController
+from common.krc.controller import RobotStateData
 from common.sim import DisturbanceConfig, Disturber, SimCell
 from common.training import Trainer, TrainingPlan
 
@@ -199,11 +201,27 @@ def cycles_to_converge(error_mm_rad: np.ndarray, tol: np.ndarray = TOLERANCE_MM_
 
 
 class _Loop:
-    """The lockstep cycle: robot state -> features -> a controller's correction -> robot."""
+    """The lockstep cycle: robot state -> features -> a controller's correction -> robot.
 
-    def __init__(self, cell: SimCell, krc: KrcController, features) -> None:
-        self.cell, self.krc, self.features = cell, krc, features
+    ``ahead`` (the fusion-servo's default, :mod:`services.fusion_servo`): cycle n is decided
+    from the state and frames of cycle n-1, with RSol(n) predicted from what was sent for
+    n-1 (:func:`common.fusion.predicted_rsol_mm_deg`); the first cycle from its own frames.
+    """
+
+    def __init__(self, cell: SimCell, krc: KrcController, features, ahead: bool = True) -> None:
+        self.cell, self.krc, self.features, self.ahead = cell, krc, features, ahead
         self.t_s = 0.0
+        self._before: tuple[RobotStateData, np.ndarray, np.ndarray] | None = None
+
+    def _inputs(self, state: RobotStateData, f: np.ndarray) -> tuple[RobotStateData,
+                                                                    np.ndarray]:
+        """What cycle ``state.ipoc`` is decided from: its own state and frames, or (ahead)
+        those of the cycle before, as the cycle's state with RIst then and RSol predicted."""
+        if not self.ahead or self._before is None:
+            return state, f
+        before, f_before, sent = self._before
+        rsol = tuple(predicted_rsol_mm_deg(np.asarray(before.rsol_mm_deg), sent))
+        return replace(before, ipoc=state.ipoc, rsol_mm_deg=rsol), f_before
 
     def cycle(self, decide, car_pose: np.ndarray | None, want_features=None):
         """One cycle; ``decide(state, features) -> (rkorr_mm_deg, result)``; returns
@@ -217,7 +235,8 @@ class _Loop:
         else:  # time still passes for the disturbances (a lamp lasts cycles, not frames)
             self.features.skip()
             f = np.full(8, np.nan)
-        rkorr, result = decide(state, f)
+        rkorr, result = decide(*self._inputs(state, f))
+        self._before = (state, f, np.asarray(rkorr, dtype=float))
         self.krc.submit_correction(state.ipoc, np.asarray(rkorr, dtype=float), self.t_s)
         self.krc.end_cycle(self.t_s + self.krc.config.deadline_s)
         self.t_s += self.krc.config.cycle_s
@@ -297,8 +316,6 @@ def _features(cell: SimCell, vision: bool, seed: int, disturbances: DisturbanceC
 
 
 def _krc(cell: SimCell, krc_config: KrcConfig | None, seed: int) -> KrcController:
-    from dataclasses import replace
-
     base = krc_config or KrcConfig()
     return KrcController(replace(base, start_pose_mm_deg=tuple(cell.nominal_tool_pose_mm_deg),
                                  seed=seed))
@@ -307,13 +324,15 @@ def _krc(cell: SimCell, krc_config: KrcConfig | None, seed: int) -> KrcControlle
 def train(*, seed: int = 0, vision: bool = False, plan: TrainingPlan | None = None,
           cell: SimCell | None = None, krc_config: KrcConfig | None = None,
           disturbances: DisturbanceConfig = TRAIN_DISTURBANCES,
-          outliers: PlantedOutliers | None = None, max_cycles: int = 20000) -> TrainingRun:
+          outliers: PlantedOutliers | None = None, max_cycles: int = 20000,
+          ahead: bool = True) -> TrainingRun:
     """Run the training sequence (paper section 3-4) with the car at its nominal pose.
 
-    Disturbances (``vision``) or planted outliers (fast mode) are on throughout."""
+    Disturbances (``vision``) or planted outliers (fast mode) are on throughout; ``ahead``:
+    each cycle decided from the one before's state and frames, as the cell does (_Loop)."""
     cell = cell or SimCell.default()
     feats = _features(cell, vision, seed, disturbances, outliers or TRAIN_OUTLIERS)
-    loop = _Loop(cell, _krc(cell, krc_config, seed), feats)
+    loop = _Loop(cell, _krc(cell, krc_config, seed), feats, ahead)
     trainer, cycles = _train(loop, plan or TrainingPlan(), max_cycles)
     return TrainingRun(trainer, cycles, vision, seed)
 
@@ -327,7 +346,8 @@ def run_scenario(*, seed: int = 0,
                  krc_config: KrcConfig | None = None, cell: SimCell | None = None,
                  outliers: PlantedOutliers | None = None,
                  servo_outliers: PlantedOutliers = SERVO_OUTLIERS,
-                 servo_disturbances: DisturbanceConfig = SERVO_DISTURBANCES) -> ScenarioResult:
+                 servo_disturbances: DisturbanceConfig = SERVO_DISTURBANCES,
+                 ahead: bool = True) -> ScenarioResult:
     """Train (or reuse ``training``), fit J with ``estimator`` ("gm", "gm-paper", "ls") and
     scale ``fit_sigma_px2`` (None: the estimator's automatic one), then servo
     ``servo_cycles`` cycles from ``initial_error_mm_rad`` (mm, rad) with disturbances.
@@ -335,13 +355,15 @@ def run_scenario(*, seed: int = 0,
     what goes wrong in the features during training and servoing.
 
     The servo starts with the robot at the nominal tool pose and the car body moved so that
-    this pose has the initial error (``SimCell.car_pose_for_initial_error``)."""
+    this pose has the initial error (``SimCell.car_pose_for_initial_error``). ``ahead``:
+    each cycle is decided from the state and frames of the cycle before (the cell's
+    pipelined answer, :class:`_Loop`); False: from its own (the paper's loop)."""
     if steady_cycles < 1 or steady_cycles > servo_cycles:
         raise ValueError(f"steady_cycles must be in 1..servo_cycles ({servo_cycles}), "
                          f"got {steady_cycles}")
     cell = cell or SimCell.default()
     training = training or train(seed=seed, vision=vision, plan=plan, cell=cell,
-                                 krc_config=krc_config, outliers=outliers)
+                                 krc_config=krc_config, outliers=outliers, ahead=ahead)
     model, message = _fit(training.trainer, estimator, fit_sigma_px2)
     e0 = np.asarray(initial_error_mm_rad, dtype=float)
     common = dict(estimator=estimator, seed=seed, initial_error_mm_rad=e0, model=model,
@@ -354,7 +376,7 @@ def run_scenario(*, seed: int = 0,
                               cycles_to_converge=None, steady_rms_mm_rad=nan6,
                               steady_max_mm_rad=nan6, **common)
     feats = _features(cell, vision, seed + 7919, servo_disturbances, servo_outliers)
-    loop = _Loop(cell, _krc(cell, krc_config, seed + 1), feats)
+    loop = _Loop(cell, _krc(cell, krc_config, seed + 1), feats, ahead)
     servo = ServoController(model, servo_config)
     errors, outs, stopped = _servo(loop, servo, cell.car_pose_for_initial_error(e0),
                                    servo_cycles)

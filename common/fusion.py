@@ -265,9 +265,13 @@ class StateFilter:
     _chain: tuple[int, int] | None = None
     _chain_len: int = 0
 
-    def accept(self, ipoc: int, seq: int) -> bool:
-        """True when the state ``(ipoc, seq)`` is the next of the stream being followed."""
-        if self.last is None or _follows(self.last, ipoc, seq, self.max_jump):
+    def accept(self, ipoc: int, seq: int, plausible: bool = True) -> bool:
+        """True when the state ``(ipoc, seq)`` is the next of the stream being followed.
+
+        ``plausible`` False: the caller refuses it on its own grounds, but it still counts
+        towards a resync (a new stream must be able to take over whatever poisoned the
+        old one's last values)."""
+        if plausible and (self.last is None or _follows(self.last, ipoc, seq, self.max_jump)):
             self.last, self._chain, self._chain_len = (ipoc, seq), None, 0
             return True
         self.refused += 1

@@ -184,10 +184,11 @@ class CorrectionStream:
     def accept(self, ipoc: int, seq: int) -> bool:
         """True when the correction ``(ipoc, seq)`` continues the stream being followed."""
         last = self.seqs.last
-        if last is not None and ipoc - self.last_ipoc < seq - last[1]:
-            self.refused += 1  # the seq went on further than the ipoc: not the servo's
-            return False
-        if not self.seqs.accept(seq, seq):
+        # the seq going on further than the ipoc is not the servo's; it still counts towards
+        # a resync, or one injected message that was taken (a future ipoc with the servo's
+        # next seq) would lock the servo's own stream out for good
+        plausible = last is None or ipoc - self.last_ipoc >= seq - last[1]
+        if not self.seqs.accept(seq, seq, plausible):
             self.refused += 1
             return False
         self.last_ipoc = ipoc

@@ -337,6 +337,16 @@ def test_the_stream_rule_seq_plus_one_ipoc_at_least_as_much():
     assert stream.accept(13, 5) and stream.refused == 3 and stream.resyncs == 0
 
 
+def test_an_injected_next_cycle_correction_locks_the_servo_out_for_three_at_most():
+    stream = CorrectionStream()
+    assert stream.accept(10, 3)
+    assert stream.accept(12, 4)  # injected: the next cycle's ipoc with the servo's next seq
+    # the servo's own (11, 4), (12, 5), (13, 6): seq now further on than the ipoc, refused,
+    # but following each other: the third resyncs, and the stream is the servo's again
+    assert [stream.accept(i, q) for i, q in ((11, 4), (12, 5), (13, 6))] == [False] * 2 + [True]
+    assert stream.accept(14, 7) and stream.resyncs == 1
+
+
 def test_a_flood_of_other_cycles_never_pushes_out_this_cycles_correction():
     side = BusSide(StandInBus(), "lockstep")
     side.send(side.state_message(ipoc=5, rist=DEFAULT_START_POSE_MM_DEG,
