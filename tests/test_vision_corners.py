@@ -138,6 +138,7 @@ def test_division_lens_round_trips_and_is_the_identity_without_distortion():
     pts = np.random.default_rng(0).uniform([0, 0], [1023, 767], (50, 2))
     assert np.allclose(lens.distort(lens.undistort(pts)), pts, atol=1e-9)
     assert np.allclose(lens.undistort(pts[0]), lens.undistort(pts)[0])
+    assert np.allclose(lens.distort_xy(*pts[3]), lens.distort(pts)[3], atol=1e-12)
     assert np.allclose(RadialLens.for_image(0.0, (1024, 768)).undistort(pts), pts)
     assert lens.centre_px == (511.5, 383.5) and lens.radius_px == 640.0
     shifted = lens.shifted((100, 50))

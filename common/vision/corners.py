@@ -364,12 +364,15 @@ def _fit_ray(img: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray, normal: n
     return s
 
 
-def _lens_tangent(lens: RadialLens, corner_u: np.ndarray, corner_d: np.ndarray,
+def _lens_tangent(lens: RadialLens, corner_u: np.ndarray, corner_d: tuple[float, float],
                   direction_u: np.ndarray) -> np.ndarray:
     """Unit direction (2,) in distorted px at ``corner_d`` of the image of the undistorted
     line through ``corner_u`` along ``direction_u`` (a 16 px chord of its distorted image)."""
-    v = lens.distort(corner_u + 16.0 * direction_u) - corner_d
-    return v / np.linalg.norm(v)
+    x, y = lens.distort_xy(float(corner_u[0] + 16.0 * direction_u[0]),
+                           float(corner_u[1] + 16.0 * direction_u[1]))
+    vx, vy = x - corner_d[0], y - corner_d[1]
+    norm = math.hypot(vx, vy)
+    return np.array([vx / norm, vy / norm])
 
 
 def _edge_lines(samples: Sequence[EdgeSamples], corner: np.ndarray, p: ExtractorParams,
@@ -389,11 +392,11 @@ def _edge_lines(samples: Sequence[EdgeSamples], corner: np.ndarray, p: Extractor
     if lens is None:
         return new, [f.direction for f in fits], fits
     try:
-        new_d = lens.distort(new)
+        new_d = lens.distort_xy(float(new[0]), float(new[1]))
         dirs = [_lens_tangent(lens, new, new_d, f.direction) for f in fits]
     except ValueError:
         return "no-corner"
-    return new_d, dirs, fits
+    return np.array(new_d), dirs, fits
 
 
 def _lens_equations(lens: RadialLens, samples: Sequence[EdgeSamples],

@@ -88,6 +88,16 @@ class RadialLens:
             raise ValueError(f"point beyond the fold of the lens model k={self.k}")
         return np.asarray(self.centre_px) + v * (2.0 / (1.0 + np.sqrt(1.0 - q)))
 
+    def distort_xy(self, x_px: float, y_px: float) -> tuple[float, float]:
+        """:meth:`distort` of one point in plain floats (~20x cheaper than numpy for one)."""
+        cx, cy = self.centre_px
+        vx, vy = x_px - cx, y_px - cy
+        q = 4.0 * self.k * (vx * vx + vy * vy) / self.radius_px**2
+        if q >= 1.0:
+            raise ValueError(f"point beyond the fold of the lens model k={self.k}")
+        f = 2.0 / (1.0 + math.sqrt(1.0 - q))
+        return cx + f * vx, cy + f * vy
+
     def sensitivity(self, xy_px: np.ndarray, normal: np.ndarray) -> np.ndarray:
         """``g = d(n . p_u)/dk`` (K,) at distorted ``xy_px`` (K, 2) for the unit ``normal`` (2,)."""
         v = self._rel(xy_px)

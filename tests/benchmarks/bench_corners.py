@@ -6,15 +6,18 @@ Run from the repository root: ``python tests/benchmarks/bench_corners.py``. Writ
 * accuracy on undisturbed frames (rounded corners, both polarities, the four cameras, random
   tool poses within the paper's training ranges, +-10 mm and +-2.5 deg): error of the window
   search (320x320 around the corner, offset as a tracker's would be) and of the whole-frame
-  search from the true intersection of the straight edges; also on a distortion-free cell,
-  which separates the extractor from the lens's bending of the straight edges;
+  search from the true intersection of the straight edges, each with straight edges and with
+  the lens (calibrated from other whole frames for the window; the frame's own for the whole
+  frame); also on a distortion-free cell, which separates the extractor from the lens's
+  bending of the straight edges;
 * frames without a corner (blank, noise only, a single edge, a parallel band): valid results;
 * time per frame at 1024x768: window search, whole-frame search, tracker update;
 * disturbances (lamp, sparks, reflection, occlusion, one kind per frame): share of frames with a
   gross error (> 1 px) while claiming valid, share flagged invalid;
 * the tracker on moving sequences (clean, and episodes of each disturbance kind), with its
   fast path (re-measuring last frame's edges) and without it (``fast_path=False``: the window
-  searched every frame, the behaviour before the fast path), on the same frames.
+  searched every frame, the behaviour before the fast path), and the fast path without lens
+  self-calibration, on the same frames.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from common.sim import KINDS, DisturbanceConfig, SimCell, SimCellConfig, sample_
 from common.sim.camera import Intrinsics
 from common.sim.disturb import Disturber
 from common.vision import CornerTracker, ExtractorParams, TrackerParams, extract_corner
+from common.vision.calibrate import calibrate_lens
 from tests.benchmarks.report import markdown_table, write_section
 
 GROSS_PX = 1.0
@@ -42,7 +46,10 @@ N_DISTURBED = 60  # per kind and polarity
 N_SEQUENCE = 60  # frames per tracked sequence (one per polarity and camera)
 EPISODES = {"clean": {}, "lamp": {"lamp_rate": 0.05}, "sparks": {"spark_rate": 0.3},
             "reflection": {"reflection_rate": 0.05}, "occlusion": {"occlusion_rate": 0.05}}
-MODES = {"search every frame": {"fast_path": False}, "fast path": {}}
+MODES = {"search every frame": {"fast_path": False},
+         "fast path, straight edges": {"self_calibrate": False},
+         "fast path, self-calibrated lens": {}}
+N_CALIBRATION = 4  # whole frames per camera for calibrate_lens (other poses than the test's)
 
 
 def _random_pose(cell: SimCell, rng: np.random.Generator) -> np.ndarray:
@@ -65,25 +72,60 @@ def _frames(cell: SimCell, rng: np.random.Generator, n: int, kind: str | None = 
                           disturbances=dist)
 
 
-def _errors(frames, rng: np.random.Generator) -> dict[str, list[float]]:
-    """Error (px, NaN if invalid) of the window and the whole-frame search per frame."""
-    out: dict[str, list[float]] = {"window": [], "full": []}
+def _errors(frames, rng: np.random.Generator, lens_k: dict[int, float]) -> dict[str, list[float]]:
+    """Error (px, NaN if invalid) per frame of each search and lens: the window search with
+    straight edges and with the camera's calibrated ``lens_k``, the whole-frame search with
+    straight edges and with the frame's own lens (the default)."""
+    straight = ExtractorParams(lens_from_frame=False)
+    out: dict[str, list[float]] = {m: [] for m in SEARCHES}
     for f in frames:
+        win = _window(f.corner_px, rng)
         for mode in out:
-            win = _window(f.corner_px, rng) if mode == "window" else None
-            r = extract_corner(f.image, window=win)
+            search, lens = SEARCHES[mode]
+            p = (straight if lens == "none" else ExtractorParams(lens_k=lens_k[f.camera])
+                 if lens == "calibrated" else ExtractorParams())
+            r = extract_corner(f.image, window=win if search == "window" else None, params=p)
             out[mode].append(float(np.hypot(*(r.corner_px - f.corner_px))) if r.valid
                              else float("nan"))
     return out
 
 
-def _accuracy_rows(rng: np.random.Generator) -> list[list[object]]:
-    rows = []
+SEARCHES = {"window, straight edges": ("window", "none"),
+            "window, calibrated lens": ("window", "calibrated"),
+            "full, straight edges": ("full", "none"),
+            "full, frame's own lens (default)": ("full", "own")}
+
+
+def _calibrations(cell: SimCell, rng: np.random.Generator) -> dict[int, float]:
+    """``calibrate_lens`` per camera on ``N_CALIBRATION`` whole frames at other random poses
+    (images only; the sim's lens is not read)."""
+    out = {}
+    for camera in (1, 2, 3, 4):
+        frames = [cell.render(camera=camera, tool_pose_mm_deg=_random_pose(cell, rng),
+                              rng=np.random.default_rng(int(rng.integers(1 << 31)))).image
+                  for _ in range(N_CALIBRATION)]
+        cal = calibrate_lens(frames)
+        out[camera] = 0.0 if cal.k is None else cal.k
+    return out
+
+
+def _true_k(cell: SimCell) -> float:
+    """The division coefficient matching the sim's k1 to first order, for the report only."""
+    intr = cell.config.intrinsics
+    return intr.k1 * (np.hypot(intr.width_px, intr.height_px) / 2 / intr.f_px) ** 2
+
+
+def _accuracy_rows(rng: np.random.Generator) -> tuple[list[list[object]], list[str]]:
+    rows, notes = [], []
     cells = {"default (k1=-0.08)": {}, "no distortion": {"intrinsics": Intrinsics(k1=0, k2=0)}}
     for label, over in cells.items():
         for pol in ("dark", "bright"):
             cell = SimCell(replace(SimCellConfig(polarity=pol), **over))
-            errs = _errors(_frames(cell, rng, 4 * N_POSES), rng)
+            lens_k = _calibrations(cell, rng)
+            notes.append(f"{label}, {pol}: calibrated k per camera "
+                         f"{', '.join(f'{k:.4f}' for k in lens_k.values())} (first-order "
+                         f"equivalent of the sim's lens {_true_k(cell):.4f})")
+            errs = _errors(_frames(cell, rng, 4 * N_POSES), rng, lens_k)
             for mode, e in errs.items():
                 e = np.asarray(e)
                 ok = e[np.isfinite(e)]
@@ -91,7 +133,7 @@ def _accuracy_rows(rng: np.random.Generator) -> list[list[object]]:
                 met = "yes" if rms <= 0.05 and worst <= 0.2 and len(ok) == len(e) else "NO"
                 rows.append([label, pol, mode, len(e), len(e) - len(ok), f"{rms:.3f}",
                              f"{worst:.3f}", met])
-    return rows
+    return rows, notes
 
 
 def _no_corner_frames(rng: np.random.Generator, n: int):
@@ -138,7 +180,11 @@ def _timing_rows(rng: np.random.Generator) -> list[list[object]]:
     for label, target, fn in [
             ("window 320x320", 1.0,
              lambda: (k := next(it) % 8, extract_corner(frames[k].image, window=wins[k]))),
-            ("whole frame", 15.0, lambda: extract_corner(frames[next(it) % 8].image))]:
+            ("whole frame, frame's own lens (default)", 15.0,
+             lambda: extract_corner(frames[next(it) % 8].image)),
+            ("whole frame, straight edges", 15.0,
+             lambda: extract_corner(frames[next(it) % 8].image,
+                                    params=ExtractorParams(lens_from_frame=False)))]:
         med, p95 = _time_ms(fn, 120)
         rows.append([label, f"{med:.2f}", f"{p95:.2f}", f"<= {target:g}",
                      "yes" if med <= target else "NO"])
@@ -207,13 +253,32 @@ def _sequence_rows() -> list[list[object]]:
     return rows
 
 
+DISTURBED_SEARCHES = {"window": ("window", None),
+                      "full, straight edges": ("full", ExtractorParams(lens_from_frame=False)),
+                      "full, frame's own lens (default)": ("full", None)}
+
+
+def _disturbed_errors(frames, rng: np.random.Generator) -> dict[str, list[float]]:
+    """Error (px, NaN if invalid) of the window and the whole-frame searches (the latter with
+    straight edges and with the frame's own lens), on the same frames."""
+    out: dict[str, list[float]] = {m: [] for m in DISTURBED_SEARCHES}
+    for f in frames:
+        win = _window(f.corner_px, rng)
+        for mode, (search, params) in DISTURBED_SEARCHES.items():
+            r = extract_corner(f.image, window=win if search == "window" else None,
+                               params=params)
+            out[mode].append(float(np.hypot(*(r.corner_px - f.corner_px))) if r.valid
+                             else float("nan"))
+    return out
+
+
 def _disturbance_rows(rng: np.random.Generator) -> list[list[object]]:
     rows = []
     for kind in KINDS:
-        stats = {"window": [0, 0, 0], "full": [0, 0, 0]}  # n, gross & valid, invalid
+        stats = {m: [0, 0, 0] for m in DISTURBED_SEARCHES}  # n, gross & valid, invalid
         for pol in ("dark", "bright"):
             frames = _frames(SimCell.default(polarity=pol), rng, N_DISTURBED, kind)
-            for mode, errs in _errors(frames, rng).items():
+            for mode, errs in _disturbed_errors(frames, rng).items():
                 e = np.asarray(errs)
                 s = stats[mode]
                 s[0] += len(e)
@@ -229,39 +294,43 @@ def main() -> None:
     cv2.setNumThreads(1)
     rng = np.random.default_rng(2024)
     t0 = time.perf_counter()
-    acc = _accuracy_rows(rng)
+    acc, cal_notes = _accuracy_rows(rng)
     none = _no_corner_rows(rng)
     timing = _timing_rows(rng)
-    dist = _disturbance_rows(rng)
+    dist = _disturbance_rows(np.random.default_rng(2025))  # its own stream: same frames
     seqs = _sequence_rows()
     body = "\n\n".join([
         "Accuracy on undisturbed frames (target: RMS <= 0.05 px, worst <= 0.2 px; error from "
         "the sim's true intersection of the straight edges; random tool poses within +-10 mm, "
         "+-2.5 deg; the four cameras):",
-        markdown_table(["cell", "polarity", "search", "frames", "invalid", "RMS px",
+        markdown_table(["cell", "polarity", "search, lens", "frames", "invalid", "RMS px",
                         "worst px", "target met"], acc),
-        "The default cell's lens (k1 = -0.08) bends the straight roof edges; the extractor fits "
-        "straight lines beyond the ~80 px rounding and extrapolates them to the corner, so the "
-        "bending shows up as error. The distortion-free rows isolate the extractor. "
-        "A straight edge at distance rho (normalised) from the principal point bends with "
-        "curvature about 2 k1 rho / f ~ 1e-5 /px here; a line fitted over [a, b] px from the "
-        "corner (a ~ 70 px past the rounding, b ~ 170 px) misses the corner by about "
-        "curvature (a^2 + 4ab + b^2) / 12 ~ 0.07 px, and even a zero-length fit at a would "
-        "keep curvature a^2 / 2 ~ 0.025 px: fitting only the straightest part nearest the tip "
-        "cannot remove it, so it was not adopted. Tried and not kept: "
-        "ExtractorParams(edge_model='quadratic') (a free curvature per edge and frame: the "
-        "extrapolation over the ~70 px gap amplifies the noise more than it removes, worse on "
-        "these frames), and in the tracker a curvature averaged over 32 frames taken out of the "
-        "fast path's samples (worse in a trial on 100-frame sequences like those below: clean "
-        "RMS 0.059 vs 0.048 px, and "
-        "disturbed frames polluted the average, up to 1.6 px; the residual curvature is "
-        "dominated by what is left of the rounding at the inner end, not by the lens).",
+        "The default cell's lens (k1 = -0.08) bends the straight roof edges; with straight "
+        "edges the extractor fits lines beyond the ~80 px rounding and extrapolates them to "
+        "the corner, so the bending shows up as error (a line fitted over [a, b] px from the "
+        "corner, a ~ 70, b ~ 170, misses it by about curvature (a^2 + 4ab + b^2) / 12 ~ 0.07 "
+        "px). The lens rows straighten the edges first (common/vision/lens.py: a one-parameter "
+        "division model about the image centre, p_u = c + (p_d - c) / (1 + k rho^2), rho = "
+        "|p_d - c| / half-diagonal; lines fitted to the undistorted edge samples, intersected, "
+        "the intersection mapped back). k comes from the images only, by plumb line: the "
+        "curvature of the edges that one k explains. A window's ~150 px of edge pin k only to "
+        "~200 % per frame (information ~ length^5), so a window search does not estimate it; a "
+        "whole frame's edges sampled out to the image border pin it to ~5-15 % in one frame: "
+        "'frame's own lens' is the whole-frame search's default "
+        "(ExtractorParams.lens_from_frame), 'calibrated lens' passes "
+        f"ExtractorParams(lens_k=...) from calibrate_lens on {N_CALIBRATION} other whole "
+        "frames of the camera. The distortion-free rows isolate the extractor (and show that "
+        "the self-calibration does no harm there). Tried before and not kept: a free curvature "
+        "per edge and frame (edge_model='quadratic': noise amplification over the gap) and a "
+        "per-edge curvature averaged over frames in the tracker.",
+        "Lens calibrations used above (k per camera 1-4; the sim's lens is read only for this "
+        "line): " + "; ".join(cal_notes) + ".",
         "Frames without a corner (target: no valid result), 1024x768:",
         markdown_table(["frame", "frames", "valid (whole frame)", "valid (window)"], none),
         "Time per frame, single thread, 1024x768 (ms):",
         markdown_table(["search", "median", "p95", "target", "met (median)"], timing),
         f"Disturbances (one kind per frame, default strength, near the corner; gross = valid "
-        f"but > {GROSS_PX:g} px from the truth):",
+        f"but > {GROSS_PX:g} px from the truth; the whole-frame rows on the same frames):",
         markdown_table(["kind", "search", "frames", "gross & valid", "flagged invalid",
                         "valid & < 1 px"], dist),
         f"The tracker on moving sequences ({N_SEQUENCE} frames per polarity and camera, the "
@@ -269,7 +338,12 @@ def main() -> None:
         "worker gives; episodes as the sim's Disturber draws them: lamp rate 0.05 (20-80 "
         "frames), sparks 0.3 per frame, reflection 0.05 (5-40), occlusion 0.05 (10-60)); both "
         "modes see the same frames. 'search every frame' is the tracker before the fast path "
-        "(`TrackerParams(fast_path=False)`). Clean = frames without a disturbance:",
+        "(`TrackerParams(fast_path=False)`, lens self-calibrated), 'straight edges' the fast "
+        "path without lens self-calibration (`TrackerParams(self_calibrate=False)`), "
+        "'self-calibrated lens' the default: the tracker estimates the lens from the edges it "
+        "tracks (the first whole-frame search's long edges, then its windows', gated) and "
+        "straightens the edges once the estimate's standard error is <= 0.002. Clean = frames "
+        "without a disturbance:",
         markdown_table(["episodes", "tracker", "frames", "disturbed", "clean RMS px",
                         "clean worst px", "clean invalid", "disturbed: gross & valid",
                         "disturbed: invalid", "fast path used"], seqs),
