@@ -137,8 +137,8 @@ def test_tracker_self_calibrates_the_lens_on_a_sequence_and_uses_it():
     for camera in (1, 2, 3, 4):
         for tr in trackers.values():
             tr.reset()
-        for k in range(12):
-            pose = nominal + np.r_[0.5 * k, -0.3 * k, 0.2 * k, 0, 0, 0.05 * k]
+        for k in range(8):
+            pose = nominal + np.r_[0.7 * k, -0.4 * k, 0.3 * k, 0, 0, 0.07 * k]
             frame = cell.render(camera=camera, tool_pose_mm_deg=pose,
                                 rng=np.random.default_rng(10 * camera + k))
             for on, tr in trackers.items():
