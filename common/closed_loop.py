@@ -204,39 +204,53 @@ class _Loop:
     """The lockstep cycle: robot state -> features -> a controller's correction -> robot.
 
     ``ahead`` (the fusion-servo's default, :mod:`services.fusion_servo`): cycle n is decided
-    from the state and frames of cycle n-1, with RSol(n) predicted from what was sent for
-    n-1 (:func:`common.fusion.predicted_rsol_mm_deg`); the first cycle from its own frames.
+    from the newest frames of a cycle before n, with RIst of that cycle and RSol(n)
+    predicted from the state of n-1 and what was sent for it
+    (:func:`common.fusion.predicted_rsol_mm_deg`); the first cycle from its own frames.
+    ``frame_every``: the cameras take a frame every N-th cycle (ipoc divisible by N).
     """
 
-    def __init__(self, cell: SimCell, krc: KrcController, features, ahead: bool = True) -> None:
+    def __init__(self, cell: SimCell, krc: KrcController, features, ahead: bool = True,
+                 frame_every: int = 1) -> None:
         self.cell, self.krc, self.features, self.ahead = cell, krc, features, ahead
+        self.frame_every = frame_every
         self.t_s = 0.0
-        self._before: tuple[RobotStateData, np.ndarray, np.ndarray] | None = None
+        self._before: tuple[RobotStateData, np.ndarray] | None = None  # state n-1, sent
+        self._frame: tuple[RobotStateData, np.ndarray] | None = None  # newest frame's
 
-    def _inputs(self, state: RobotStateData, f: np.ndarray) -> tuple[RobotStateData,
-                                                                    np.ndarray]:
-        """What cycle ``state.ipoc`` is decided from: its own state and frames, or (ahead)
-        those of the cycle before, as the cycle's state with RIst then and RSol predicted."""
-        if not self.ahead or self._before is None:
-            return state, f
-        before, f_before, sent = self._before
-        rsol = tuple(predicted_rsol_mm_deg(np.asarray(before.rsol_mm_deg), sent))
-        return replace(before, ipoc=state.ipoc, rsol_mm_deg=rsol), f_before
+    def _inputs(self, state: RobotStateData, f: np.ndarray | None
+                ) -> tuple[RobotStateData, np.ndarray, int]:
+        """``(state, features, frames_ipoc)`` cycle ``state.ipoc`` is decided from: the
+        cycle's state with RIst of the frames' cycle and RSol of this one (predicted,
+        ahead), and the frames' features (``f``: this cycle's, None without a frame)."""
+        if f is not None and (not self.ahead or self._before is None):
+            return state, f, state.ipoc
+        if self._frame is None:
+            return state, np.full(8, np.nan), state.ipoc
+        frame_state, f_frame = self._frame
+        rsol = state.rsol_mm_deg
+        if self.ahead and self._before is not None:
+            before, sent = self._before
+            rsol = tuple(predicted_rsol_mm_deg(np.asarray(before.rsol_mm_deg), sent))
+        return (replace(state, rist_mm_deg=frame_state.rist_mm_deg, rsol_mm_deg=rsol),
+                f_frame, frame_state.ipoc)
 
     def cycle(self, decide, car_pose: np.ndarray | None, want_features=None):
-        """One cycle; ``decide(state, features) -> (rkorr_mm_deg, result)``; returns
-        ``(true pose error before the cycle, result)``."""
+        """One cycle; ``decide(state, features, frames_ipoc) -> (rkorr_mm_deg, result)``;
+        returns ``(true pose error before the cycle, result)``."""
         state = self.krc.start_cycle(self.t_s)
         actual = np.asarray(self.krc.state().rist_mm_deg)  # noise-free, for truth and images
         error = self.cell.pose_error_mm_rad(actual, car_pose)
-        wanted = want_features is None or want_features(state)
-        if wanted:
+        framed = state.ipoc % self.frame_every == 0
+        if framed and (want_features is None or want_features(state)):
             f = self.features(actual, car_pose)
         else:  # time still passes for the disturbances (a lamp lasts cycles, not frames)
             self.features.skip()
-            f = np.full(8, np.nan)
+            f = np.full(8, np.nan) if framed else None
         rkorr, result = decide(*self._inputs(state, f))
-        self._before = (state, f, np.asarray(rkorr, dtype=float))
+        if f is not None:
+            self._frame = (state, f)
+        self._before = (state, np.asarray(rkorr, dtype=float))
         self.krc.submit_correction(state.ipoc, np.asarray(rkorr, dtype=float), self.t_s)
         self.krc.end_cycle(self.t_s + self.krc.config.deadline_s)
         self.t_s += self.krc.config.cycle_s
@@ -246,8 +260,8 @@ class _Loop:
 def _train(loop: _Loop, plan: TrainingPlan, max_cycles: int) -> tuple[Trainer, int]:
     trainer = Trainer(plan)
 
-    def decide(state, f):
-        act = trainer.step(state.ipoc, f, state.rist_mm_deg, state.rsol_mm_deg)
+    def decide(state, f, frames_ipoc):
+        act = trainer.step(frames_ipoc, f, state.rist_mm_deg, state.rsol_mm_deg)
         return act.rkorr_mm_deg, act
 
     def wants(state):
@@ -274,7 +288,7 @@ def _fit(trainer: Trainer, estimator: str,
 
 def _servo(loop: _Loop, servo: ServoController, car_pose: np.ndarray,
            cycles: int) -> tuple[np.ndarray, list, str]:
-    def decide(state, f):
+    def decide(state, f, _frames_ipoc):
         out = servo.step(state.ipoc, f, state.rist_mm_deg, state.rsol_mm_deg)
         return out.rkorr_mm_deg, out
 
@@ -325,14 +339,14 @@ def train(*, seed: int = 0, vision: bool = False, plan: TrainingPlan | None = No
           cell: SimCell | None = None, krc_config: KrcConfig | None = None,
           disturbances: DisturbanceConfig = TRAIN_DISTURBANCES,
           outliers: PlantedOutliers | None = None, max_cycles: int = 20000,
-          ahead: bool = True) -> TrainingRun:
+          ahead: bool = True, frame_every: int = 1) -> TrainingRun:
     """Run the training sequence (paper section 3-4) with the car at its nominal pose.
 
     Disturbances (``vision``) or planted outliers (fast mode) are on throughout; ``ahead``:
     each cycle decided from the one before's state and frames, as the cell does (_Loop)."""
     cell = cell or SimCell.default()
     feats = _features(cell, vision, seed, disturbances, outliers or TRAIN_OUTLIERS)
-    loop = _Loop(cell, _krc(cell, krc_config, seed), feats, ahead)
+    loop = _Loop(cell, _krc(cell, krc_config, seed), feats, ahead, frame_every)
     trainer, cycles = _train(loop, plan or TrainingPlan(), max_cycles)
     return TrainingRun(trainer, cycles, vision, seed)
 
@@ -347,7 +361,7 @@ def run_scenario(*, seed: int = 0,
                  outliers: PlantedOutliers | None = None,
                  servo_outliers: PlantedOutliers = SERVO_OUTLIERS,
                  servo_disturbances: DisturbanceConfig = SERVO_DISTURBANCES,
-                 ahead: bool = True) -> ScenarioResult:
+                 ahead: bool = True, frame_every: int = 1) -> ScenarioResult:
     """Train (or reuse ``training``), fit J with ``estimator`` ("gm", "gm-paper", "ls") and
     scale ``fit_sigma_px2`` (None: the estimator's automatic one), then servo
     ``servo_cycles`` cycles from ``initial_error_mm_rad`` (mm, rad) with disturbances.
@@ -357,13 +371,15 @@ def run_scenario(*, seed: int = 0,
     The servo starts with the robot at the nominal tool pose and the car body moved so that
     this pose has the initial error (``SimCell.car_pose_for_initial_error``). ``ahead``:
     each cycle is decided from the state and frames of the cycle before (the cell's
-    pipelined answer, :class:`_Loop`); False: from its own (the paper's loop)."""
+    pipelined answer, :class:`_Loop`); False: from its own (the paper's loop).
+    ``frame_every``: a frame every N-th cycle (the cycles between reuse the newest)."""
     if steady_cycles < 1 or steady_cycles > servo_cycles:
         raise ValueError(f"steady_cycles must be in 1..servo_cycles ({servo_cycles}), "
                          f"got {steady_cycles}")
     cell = cell or SimCell.default()
     training = training or train(seed=seed, vision=vision, plan=plan, cell=cell,
-                                 krc_config=krc_config, outliers=outliers, ahead=ahead)
+                                 krc_config=krc_config, outliers=outliers, ahead=ahead,
+                                 frame_every=frame_every)
     model, message = _fit(training.trainer, estimator, fit_sigma_px2)
     e0 = np.asarray(initial_error_mm_rad, dtype=float)
     common = dict(estimator=estimator, seed=seed, initial_error_mm_rad=e0, model=model,
@@ -376,7 +392,7 @@ def run_scenario(*, seed: int = 0,
                               cycles_to_converge=None, steady_rms_mm_rad=nan6,
                               steady_max_mm_rad=nan6, **common)
     feats = _features(cell, vision, seed + 7919, servo_disturbances, servo_outliers)
-    loop = _Loop(cell, _krc(cell, krc_config, seed + 1), feats, ahead)
+    loop = _Loop(cell, _krc(cell, krc_config, seed + 1), feats, ahead, frame_every)
     servo = ServoController(model, servo_config)
     errors, outs, stopped = _servo(loop, servo, cell.car_pose_for_initial_error(e0),
                                    servo_cycles)

@@ -187,6 +187,7 @@ class Trainer:
         self._fd_frames: list[np.ndarray] = []
         self._failed = ""
         self._total_frames = self.plan.fd_frames + self.plan.n_samples()
+        self._last_frame_ipoc: int | None = None
 
     def _make_stops(self) -> list[_Stop]:
         zero = np.zeros(6)
@@ -258,7 +259,8 @@ class Trainer:
 
     def step(self, ipoc: int, features_px: np.ndarray, rist_mm_deg: np.ndarray,
              rsol_mm_deg: np.ndarray) -> TrainAction:
-        """One robot cycle: features (8,) px (NaN where invalid), RIst and RSol (6,) mm/deg.
+        """One robot cycle: features (8,) px (NaN where invalid) of the frames of cycle
+        ``ipoc`` (a frame seen before is not taken twice), RIst and RSol (6,) mm/deg.
 
         Moves toward the current stop by ``clamp(target - RSol)``; once RSol is there and
         ``|RSol - RIst| <= settle_tol`` for ``settle_cycles`` cycles, this cycle's features
@@ -288,6 +290,9 @@ class Trainer:
         return self._take_frame(int(ipoc), f, stop)
 
     def _take_frame(self, ipoc: int, f: np.ndarray, stop: _Stop) -> TrainAction:
+        if stop.kind != "return" and ipoc == self._last_frame_ipoc:
+            return self._action(np.zeros(6), [], "settle")  # the same frame again: wait
+        self._last_frame_ipoc = ipoc
         if stop.kind == "return":
             self._f_d = nan_median(np.array(self._fd_frames + self._nominal_sample_frames()))
             self._advance()

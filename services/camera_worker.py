@@ -147,7 +147,10 @@ def make_pipeline(cfg: CellConfig, camera: int, source_spec: str) -> CornerPipel
                                         cfg.camera.capture_latency_cycles, window_only=True)
     else:
         source = open_source(source_spec)
+    # the corner moves up to frame_every cycles' worth of the arm's step between frames
+    jump_px = TrackerParams.max_jump_px * cfg.camera.frame_every
     params = TrackerParams(window_px=(cfg.camera.window_px, cfg.camera.window_px),
+                           max_jump_px=jump_px,
                            extractor=ExtractorParams(polarity=cfg.camera.polarity))
     return CornerPipeline(source, CornerTracker(params))
 
@@ -230,8 +233,10 @@ class CameraWorker:
                                         valid=valid, quality=quality, reason=reason))
         self.frames += 1
 
-    def run(self, stop: threading.Event, trigger: str, fps: float) -> None:
-        """Until ``stop``: per robot state (trigger cycle) or at ``fps`` (trigger rate)."""
+    def run(self, stop: threading.Event, trigger: str, fps: float, frame_every: int = 1
+            ) -> None:
+        """Until ``stop``: per ``frame_every``-th robot state (trigger cycle: those whose
+        ipoc it divides) or at ``fps`` (trigger rate)."""
         latest: RobotState | None = None
         period_s = 1.0 / fps
         while not stop.is_set():
@@ -239,7 +244,8 @@ class CameraWorker:
             if isinstance(state, RobotState):
                 latest = state
                 if trigger == "cycle":
-                    self.step(state)
+                    if state.ipoc % frame_every == 0:
+                        self.step(state)
                     continue
             if trigger == "rate" and latest is not None:
                 self.step(latest)
@@ -258,8 +264,9 @@ def run(args: argparse.Namespace) -> int:
     stop = install_signal_handlers()
     with Bus(args.cell, f"camera-{args.camera}", bus_config_from_args(args)) as bus:
         worker = CameraWorker(bus, pipeline, args.camera)
-        log.info("camera %d: %s source, trigger %s", args.camera, args.source, trigger)
-        worker.run(stop, trigger, fps)
+        log.info("camera %d: %s source, trigger %s%s", args.camera, args.source, trigger,
+                 f" (every {cfg.camera.frame_every} cycles)" if trigger == "cycle" else "")
+        worker.run(stop, trigger, fps, cfg.camera.frame_every)
         log.info("camera %d: %d frames (%d failed), %d robot states skipped, %d refused",
                  args.camera, worker.frames, worker.failed_frames, worker.states.overwritten,
                  worker.filter.refused)

@@ -133,13 +133,22 @@ ANSWERS = ("ahead", "same-cycle")
 
 @dataclass
 class _Cycle:
-    """The next correction to send: for ``ipoc``, from ``state`` and its frames (the state
-    of ``ipoc - 1`` when answering ahead, of ``ipoc`` itself otherwise); ``deadline``
-    (monotonic s) is infinite until the answered cycle's own state arrived (realtime)."""
+    """The next correction to send: for ``ipoc``, with RSol and status from ``state`` (the
+    state of ``ipoc - 1`` when answering ahead, of ``ipoc`` itself otherwise) and the
+    features of the frames taken at ``frames`` (RIst then): ``group`` when they are
+    already in hand (the newest frames, reused on a cycle without a frame), else the
+    group of ``frames.ipoc``, once its corners are in. ``deadline`` (monotonic s) is
+    infinite until the answered cycle's own state arrived (realtime)."""
 
     ipoc: int
     state: RobotState
+    frames: RobotState
     deadline: float
+    group: GroupedFeatures | None = None
+
+
+NO_FRAMES = GroupedFeatures(ipoc=0, features_px=np.full(8, np.nan),
+                            missing={c: "no frame yet" for c in (1, 2, 3, 4)})
 
 
 class FusionServo:
@@ -147,9 +156,10 @@ class FusionServo:
 
     def __init__(self, bus: Bus, core: FusionCore, model_path: Path, *, budget_s: float,
                  lockstep_wait_s: float, recording: str | None, silent_after: int = 5,
-                 answer: str = "ahead") -> None:
+                 answer: str = "ahead", frame_every: int = 1) -> None:
         self.bus, self.core, self.model_path = bus, core, model_path
-        self.ahead = answer == "ahead"
+        self.ahead, self.frame_every = answer == "ahead", frame_every
+        self.last_frames: tuple[RobotState, GroupedFeatures] | None = None
         self.following: RobotState | None = None  # ahead: the state after self.cycle's
         self.last_sent: tuple[int, np.ndarray] | None = None  # (ipoc, rkorr mm/deg)
         self.dropped_answers = 0
@@ -266,18 +276,26 @@ class FusionServo:
         if self.cycle is not None:  # a new state before we answered the last: answer now
             self.late_answers += 1
             self._answer()
-        self.cycle = _Cycle(state.ipoc, state, time.monotonic() + self._wait_s(state))
+        self.cycle = self._cycle_for(state.ipoc, state, time.monotonic() + self._wait_s(state))
+
+    def _cycle_for(self, ipoc: int, state: RobotState, deadline: float) -> _Cycle:
+        """Cycle ``ipoc`` from ``state``: from its frames when the cameras take one at
+        ``state`` (every ``frame_every``-th ipoc), else from the newest frames in hand."""
+        if state.ipoc % self.frame_every == 0:
+            return _Cycle(ipoc, state, state, deadline)
+        frames, group = self.last_frames or (state, NO_FRAMES)
+        return _Cycle(ipoc, state, frames, deadline, group)
 
     def _new_state_ahead(self, state: RobotState) -> None:
-        """State n. Its correction was sent ahead: the next one (n+1, from the state and
-        frames of n) is opened. It is still being waited for: it is due
+        """State n. Its correction was sent ahead: the next one (n+1, from the state of n and
+        the newest frames) is opened. It is still being waited for: it is due
         ``--answer-budget-ms`` from now, and n+1 opens after it. Neither (the first state,
         after lost states, a restarted adapter, or a cycle before whose frames did not
-        all come): n is answered from its own frames, as ``same-cycle`` would, and when
-        they all come the pipeline starts again (:meth:`_answer`). At start-up the cameras
-        may miss the first states; in lockstep a group that never completes would cost
-        ``--lockstep-wait-s`` every cycle, and answering without frames would let the
-        robot run ahead of the cameras."""
+        all come): n is answered from its own frames (or the newest), as ``same-cycle``
+        would, and when they all came the pipeline starts again (:meth:`_answer`). At
+        start-up the cameras may miss the first states; in lockstep a group that never
+        completes would cost ``--lockstep-wait-s`` every cycle, and answering without
+        frames would let the robot run ahead of the cameras."""
         self._maybe_answer()  # one that is due goes out before a newer state is looked at
         now, cycle = time.monotonic(), self.cycle
         if cycle is not None and cycle.ipoc == state.ipoc:
@@ -289,46 +307,51 @@ class FusionServo:
         if self.last_sent is not None and self.last_sent[0] == state.ipoc:
             self._open_after(state)
         else:
-            self.cycle, self.following = _Cycle(state.ipoc, state, now + self._wait_s(state)), None
+            self.cycle = self._cycle_for(state.ipoc, state, now + self._wait_s(state))
+            self.following = None
 
     def _open_after(self, state: RobotState) -> None:
         """Ahead: the next correction to send is for the cycle after ``state``'s."""
         deadline = (time.monotonic() + self.lockstep_wait_s if state.mode == "lockstep"
                     else float("inf"))
-        self.cycle, self.following = _Cycle(state.ipoc + 1, state, deadline), None
+        self.cycle, self.following = self._cycle_for(state.ipoc + 1, state, deadline), None
 
     def _maybe_answer(self) -> None:
-        cycle = self.cycle
-        if cycle is None:
-            return
-        came = self.arrived.get(cycle.state.ipoc, set())
-        if set(self.watchdog.awaited()) <= came:
-            self._answer()
-        elif time.monotonic() >= cycle.deadline:
-            self.late_answers += self.ahead  # same-cycle counts a state overtaking it
+        """Answer while the cycle in wait is ready (its frames in) or due."""
+        while self.cycle is not None:
+            cycle = self.cycle
+            if cycle.group is None and not set(self.watchdog.awaited()) <= self.arrived.get(
+                    cycle.frames.ipoc, set()):
+                if time.monotonic() < cycle.deadline:
+                    return
+                self.late_answers += self.ahead  # same-cycle counts a state overtaking it
             self._answer()
 
     def _answer(self) -> None:
-        """Answer :attr:`cycle` from its state's frames. Ahead, a cycle answered from its
-        own frames that all came is followed at once by the next one from the same frames
-        (the pipeline starts); an ahead answer opens the next cycle if its state is here."""
+        """Answer :attr:`cycle`. Ahead, a cycle answered from its own frames that all came
+        is followed at once by the next one from the same frames (the pipeline starts); an
+        ahead answer opens the next cycle if its state is here."""
         cycle, self.cycle = self.cycle, None
         assert cycle is not None
-        s = cycle.state
-        group = self.grouper.take(s.ipoc)
-        self.watchdog.close()
-        self.arrived = {i: cams for i, cams in self.arrived.items() if i > s.ipoc}
+        group = cycle.group
+        if group is None:
+            group = self.grouper.take(cycle.frames.ipoc)
+            self.watchdog.close()
+            self.arrived = {i: c for i, c in self.arrived.items() if i > cycle.frames.ipoc}
+            self.last_frames = (cycle.frames, group)
         self._answer_cycle(cycle, group)
         if not self.ahead:
             return
+        s = cycle.state
         if cycle.ipoc == s.ipoc and group.complete:
-            self._answer_cycle(_Cycle(s.ipoc + 1, s, cycle.deadline), group)
+            self._answer_cycle(_Cycle(s.ipoc + 1, s, cycle.frames, cycle.deadline, group),
+                               group)
         elif cycle.ipoc == s.ipoc + 1 and self.following is not None:
             self._open_after(self.following)
 
     def _answer_cycle(self, cycle: _Cycle, group: GroupedFeatures) -> None:
         """Send the correction of ``cycle.ipoc`` from ``group`` (the frames of
-        ``cycle.state``) and publish what the core says about it."""
+        ``cycle.frames``) and publish what the core says about it."""
         s = cycle.state
         rsol = np.array(s.rsol)
         if cycle.ipoc == s.ipoc + 1 and self.last_sent is not None \
@@ -336,8 +359,8 @@ class FusionServo:
             rsol = predicted_rsol_mm_deg(rsol, self.last_sent[1])
         try:
             out = self.core.cycle(cycle.ipoc, group.features_px, len(group.missing),
-                                  np.array(s.rist), rsol, s.status == "running",
-                                  frames_ipoc=s.ipoc)
+                                  np.array(cycle.frames.rist), rsol, s.status == "running",
+                                  frames_ipoc=cycle.frames.ipoc)
         except Exception as exc:  # never crash the loop, never send anything but zero then
             self.internal_errors += 1
             log.exception("cycle %d failed; holding", cycle.ipoc)
@@ -415,7 +438,8 @@ def run(args: argparse.Namespace) -> int:
     with Bus(args.cell, "fusion-servo", bus_config_from_args(args)) as bus:
         service = FusionServo(bus, core, model_path, budget_s=args.answer_budget_ms / 1000.0,
                               lockstep_wait_s=args.lockstep_wait_s, recording=args.recording,
-                              silent_after=args.silent_after, answer=args.answer)
+                              silent_after=args.silent_after, answer=args.answer,
+                              frame_every=cfg.camera.frame_every)
         log.info("fusion-servo: task %s, model %s", cfg.task.name,
                  model_path if core.model else "none yet (train first)")
         service.run(stop)

@@ -1,0 +1,135 @@
+"""How the fusion-servo answers each cycle (in process: a stand-in bus, no Zenoh, no clock
+waits): ahead (cycle n from the state and frames of n-1, RSol predicted), the frames reused on
+cycles without one (camera.frame_every), the start of the pipeline, and the answer budget."""
+
+import numpy as np
+
+from common.config import CellConfig
+from common.fusion import FusionCore
+from common.messages import CameraCorner, RobotCorrection, RobotState
+from common.pose import add_correction
+from services.fusion_servo import FusionServo
+
+POSE = (1500.0, 0.0, 1300.0, 0.0, 0.0, 180.0)
+
+
+class StandInBus:
+    """Just enough of :class:`services.bus.Bus`: what is put is kept, by message type."""
+
+    def __init__(self) -> None:
+        self.rejects: dict[str, int] = {}
+        self.sent: list = []
+
+    def key(self, suffix: str) -> str:
+        return f"ibvs/t/{suffix}"
+
+    def suffix(self, key: str) -> str:
+        return key.removeprefix("ibvs/t/")
+
+    def publisher(self, _msg_type: type, realtime: bool = False, **_kw: object) -> "StandInBus":
+        return self
+
+    def put(self, msg: object) -> None:
+        self.sent.append(msg)
+
+    def subscribe(self, *_args: object) -> None:
+        pass
+
+    def queryable(self, *_args: object) -> None:
+        pass
+
+    def corrections(self) -> list[RobotCorrection]:
+        return [m for m in self.sent if isinstance(m, RobotCorrection)]
+
+
+class RecordingCore(FusionCore):
+    """The real mode machine, its calls kept: (ipoc, frames_ipoc, rist, rsol)."""
+
+    calls: list
+
+    def cycle(self, ipoc, features_px, missing, rist_mm_deg, rsol_mm_deg, robot_running,
+              frames_ipoc=None):
+        self.calls.append((ipoc, frames_ipoc, tuple(rist_mm_deg), tuple(rsol_mm_deg)))
+        return super().cycle(ipoc, features_px, missing, rist_mm_deg, rsol_mm_deg,
+                             robot_running, frames_ipoc)
+
+
+def make_servo(frame_every: int = 1, budget_s: float = 0.006) -> tuple[FusionServo, StandInBus]:
+    cfg = CellConfig()
+    core = RecordingCore(task="t", plan=cfg.training, servo_config=cfg.servo)
+    core.calls = []
+    bus = StandInBus()
+    servo = FusionServo(bus, core, model_path=None, budget_s=budget_s, lockstep_wait_s=2.0,
+                        recording=None, frame_every=frame_every)
+    return servo, bus
+
+
+def state(ipoc: int, x_mm: float = 0.0, mode: str = "realtime") -> RobotState:
+    pose = (POSE[0] + x_mm, *POSE[1:])
+    return RobotState(ipoc=ipoc, rist=pose, rsol=pose, delay=0, status="running",
+                      stop_reason="", mode=mode).stamped(ipoc - 1, 0)
+
+
+def feed_state(servo: FusionServo, s: RobotState) -> None:
+    assert servo.states.accept(s.ipoc, s.seq)
+    servo._new_state(s)
+    servo._maybe_answer()
+
+
+def feed_corners(servo: FusionServo, ipoc: int, cameras=(1, 2, 3, 4)) -> None:
+    for cam in cameras:
+        corner = CameraCorner(camera=cam, ipoc=ipoc, x=100.0 * cam, y=50.0, valid=True,
+                              quality=1.0, reason="").stamped(ipoc, 0)
+        servo._new_corner(corner, f"ibvs/t/camera/{cam}/corner")
+        servo._maybe_answer()
+
+
+def test_ahead_answers_the_next_cycle_from_this_cycles_frames_before_its_state():
+    servo, bus = make_servo()
+    feed_state(servo, state(1))
+    assert bus.corrections() == []  # waits for the frames of cycle 1
+    feed_corners(servo, 1)
+    # the pipeline starts: cycle 1 from its own frames, cycle 2 at once from the same
+    assert [c.ipoc for c in bus.corrections()] == [1, 2]
+    feed_state(servo, state(2, x_mm=0.5))
+    feed_corners(servo, 2, cameras=(1, 2, 3))
+    assert [c.ipoc for c in bus.corrections()] == [1, 2]  # camera 4 of cycle 2 not in yet
+    feed_corners(servo, 2, cameras=(4,))
+    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3]  # before state 3 exists
+    ipoc, frames_ipoc, rist, rsol = servo.core.calls[-1]
+    assert (ipoc, frames_ipoc) == (3, 2)
+    assert rist[0] == POSE[0] + 0.5  # RIst when the frames were taken
+    sent_2 = np.array(bus.corrections()[1].rkorr)
+    assert np.allclose(rsol, add_correction(np.array(state(2, 0.5).rsol), sent_2))
+
+
+def test_cycles_without_a_frame_reuse_the_newest_frames_at_once():
+    servo, bus = make_servo(frame_every=2)
+    feed_state(servo, state(1))  # no frame at odd ipocs: answered at once (no frames yet)
+    assert [c.ipoc for c in bus.corrections()] == [1]
+    feed_state(servo, state(2))
+    feed_corners(servo, 2)
+    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3]
+    feed_state(servo, state(3))  # cycle 4 from the frames of 2, without waiting
+    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3, 4]
+    assert servo.core.calls[-1][:2] == (4, 2)
+    feed_state(servo, state(4))  # cycle 5 waits for the frames of 4
+    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3, 4]
+    feed_corners(servo, 4)
+    assert [c.ipoc for c in bus.corrections()][-1] == 5 and servo.core.calls[-1][:2] == (5, 4)
+
+
+def test_a_cycle_whose_frames_are_late_is_answered_when_its_state_came_and_the_budget_ran():
+    servo, bus = make_servo(budget_s=60.0)
+    feed_state(servo, state(1))
+    feed_corners(servo, 1)
+    feed_state(servo, state(2))
+    feed_corners(servo, 2, cameras=(1, 2, 3))  # camera 4 of cycle 2 is late
+    assert [c.ipoc for c in bus.corrections()] == [1, 2]  # cycle 3's state is not here yet
+    servo.budget_s = 0.0
+    feed_state(servo, state(3))  # now it is, and the budget (0 s) is used up: sent
+    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3]
+    assert servo.late_answers == 1 and servo.core.calls[-1][:2] == (3, 2)
+    feed_corners(servo, 2, cameras=(4,))  # too late to count: stale
+    assert servo.grouper.counters.stale == 1
+    assert len({c.ipoc for c in bus.corrections()}) == len(bus.corrections())  # one each
