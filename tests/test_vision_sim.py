@@ -151,3 +151,38 @@ def test_tracker_self_calibrates_the_lens_on_a_sequence_and_uses_it():
     assert calibrated.lens_stats.stderr < 0.1 * abs(truth)
     rms = {on: float(np.sqrt(np.mean(np.square(e)))) for on, e in errs.items()}
     assert rms[True] < 0.05 and rms[True] < 0.9 * rms[False], rms
+
+
+def test_tracker_on_window_crops_centres_the_lens_on_the_camera_frame():
+    """As a window-only frame source hands them out: the whole first frame, then 320x320
+    crops. With their origin the lens is centred on the frame and straightens the edges;
+    without it (the crop's place unknown) the tracker keeps to straight edges."""
+    cell = SimCell.default()
+    nominal = np.asarray(cell.nominal_tool_pose_mm_deg, float)
+    trackers = {"origin": CornerTracker(), "no origin": CornerTracker(),
+                "straight": CornerTracker(TrackerParams(self_calibrate=False))}
+    errs = {name: [] for name in trackers}
+    for camera in (1, 3):
+        first = cell.render(camera=camera, rng=np.random.default_rng(camera))
+        last = {}  # frame px
+        for name, tr in trackers.items():
+            tr.reset()
+            res = tr.update(first.image)
+            assert res.valid
+            last[name] = res.corner_px
+        for k in range(1, 9):
+            frame = cell.render(camera=camera, tool_pose_mm_deg=nominal + np.r_[
+                1.2 * k, -0.8 * k, 0.5 * k, 0, 0, 0.1 * k], rng=np.random.default_rng(50 + k))
+            x0, y0, w, h = _window(frame.corner_px, (7.0, -5.0))
+            crop = frame.image[y0:y0 + h, x0:x0 + w]
+            for name, tr in trackers.items():
+                res = tr.update(crop, last[name] - (x0, y0),
+                                origin_px=(x0, y0) if name == "origin" else None)
+                assert res.valid, (name, res.reason)
+                last[name] = res.corner_px + np.array([x0, y0])
+                errs[name].append(np.hypot(*(last[name] - frame.corner_px)))
+    rms = {name: float(np.sqrt(np.mean(np.square(e)))) for name, e in errs.items()}
+    assert trackers["origin"].lens_k is not None
+    # a lens centred on the crop instead of the frame gives ~0.12 px here
+    assert rms["origin"] < 0.05 and rms["origin"] < rms["straight"], rms
+    assert abs(rms["no origin"] - rms["straight"]) < 0.01, rms

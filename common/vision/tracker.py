@@ -18,7 +18,7 @@ than ``lens_gate`` combined standard errors) are dropped: a disturbed frame does
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -42,7 +42,8 @@ class TrackerParams:
     None (module docstring), used once its standard error is <= ``lens_max_stderr``;
     ``lens_every``: the fast path adds its equations every this many frames (they cost ~20 us);
     ``lens_gate``: equations farther than this many standard errors from the estimate are
-    dropped.
+    dropped. ``frame_size_wh``: the camera's whole frame (W, H) px, on whose centre the lens
+    is; None: the first image updated without an origin.
     """
 
     window_px: tuple[int, int] = (320, 320)
@@ -55,6 +56,7 @@ class TrackerParams:
     lens_max_stderr: float = 0.002
     lens_every: int = 4
     lens_gate: float = 4.0
+    frame_size_wh: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         if len(self.window_px) != 2 or min(self.window_px) < 32:
@@ -93,7 +95,13 @@ class CornerTracker:
         self._reference: CornerFit | None = None  # the last search's fit
         self.lens_stats = LensStats()
         self.lens_rejected = 0
-        self._lens: RadialLens | None = None  # for the image size and lens_k last used
+        self._lens: RadialLens | None = None  # the lens last used, for _lens_origin
+        self._lens_origin: tuple[float, float] | None = None
+        self._frame_wh: tuple[int, int] | None = self.params.frame_size_wh
+        self._origin: tuple[float, float] | None = (0.0, 0.0)
+        self._whole = True
+        # what the searches run with: the lens only as passed (centred on the camera's frame)
+        self._straight = replace(self.params.extractor, lens_from_frame=False, lens_k=None)
         self._frames = 0
 
     @property
@@ -105,18 +113,47 @@ class CornerTracker:
             return known
         return self.lens_stats.estimate(self.params.lens_max_stderr)
 
-    def _lens_for(self, image: np.ndarray, *, for_equations: bool) -> RadialLens | None:
-        """The lens to fit through (full-image px); with ``for_equations`` a ``k = 0`` lens
-        while there is none (equations need the image centre), else None."""
+    def _set_geometry(self, image: np.ndarray, origin_px: tuple[float, float] | None) -> None:
+        """Where this ``image`` lies in the camera's frame (``self._origin``, None if unknown)
+        and whether it is the whole frame; the frame's size is ``frame_size_wh`` or else the
+        first image seen with no (or a zero) origin."""
+        size = (image.shape[1], image.shape[0])
+        whole_origin = origin_px is None or (origin_px[0] == 0 and origin_px[1] == 0)
+        if self._frame_wh is None and whole_origin:
+            self._frame_wh = size
+        if origin_px is None:
+            self._origin = (0.0, 0.0) if size == self._frame_wh else None  # a crop: where?
+        else:
+            self._origin = (float(origin_px[0]), float(origin_px[1])) if self._frame_wh \
+                else None
+        self._whole = self._origin == (0.0, 0.0) and size == self._frame_wh
+
+    def _lens_for(self, *, for_equations: bool) -> RadialLens | None:
+        """The lens to fit through (this image's px: the camera's frame centre moved by the
+        image's origin); with ``for_equations`` a ``k = 0`` lens while there is none
+        (equations need the centre); None when there is none or the geometry is unknown."""
         k = self.lens_k
-        if k is None and not (for_equations and self.params.self_calibrate):
+        if self._origin is None or (k is None and not (for_equations
+                                                       and self.params.self_calibrate)):
             return None
         k = 0.0 if k is None else k
-        size = (image.shape[1], image.shape[0])
         lens = self._lens
-        if lens is None or lens.k != k or lens.centre_px != ((size[0] - 1) / 2, (size[1] - 1) / 2):
-            lens = self._lens = RadialLens.for_image(k, size)
+        if lens is None or lens.k != k or self._lens_origin != self._origin:
+            lens = RadialLens.for_image(k, self._frame_wh).shifted(self._origin)
+            self._lens, self._lens_origin = lens, self._origin
         return lens
+
+    def _full_search(self, image: np.ndarray) -> tuple[CornerResult, CornerFit | None]:
+        """The whole-image search: through the lens in use; without one, the frame's own
+        estimate when the image is the whole frame, else straight edges (plus the long-edge
+        equations at ``k = 0`` when the geometry is known)."""
+        lens = self._lens_for(for_equations=False)
+        if lens is None and self._whole and self.params.extractor.lens_from_frame \
+                and self.params.self_calibrate:
+            return locate_corner(image, params=self.params.extractor)
+        if lens is None:
+            lens = self._lens_for(for_equations=True)
+        return locate_corner(image, params=self._straight, lens=lens, lens_equations=True)
 
     def _learn_lens(self, fit: CornerFit | None) -> None:
         """Add ``fit``'s plumb-line equations to :attr:`lens_stats`, gated (class docstring)."""
@@ -153,7 +190,7 @@ class CornerTracker:
         """The fast path's result, or None (counted by reason) when it declines."""
         prm = self.params
         learn = prm.self_calibrate and self._frames % prm.lens_every == 0
-        lens = self._lens_for(image, for_equations=learn)
+        lens = self._lens_for(for_equations=learn)
         try:
             out = refit_corner(image, self._window(anchor), self._seed, anchor, prm.extractor,
                                prm.refit, reference=self._reference, lens=lens,
@@ -168,7 +205,6 @@ class CornerTracker:
         return res
 
     def _search(self, image: np.ndarray, anchor: np.ndarray | None) -> CornerResult:
-        ex = self.params.extractor
         if anchor is not None:
             H, W = image.shape[:2]
             if -W < anchor[0] < 2 * W and -H < anchor[1] < 2 * H:
@@ -178,21 +214,28 @@ class CornerTracker:
                     if res is not None:
                         return res
                 try:
-                    res, fit = locate_corner(image, window=self._window(anchor), params=ex,
-                                             lens=self._lens_for(image, for_equations=True))
+                    res, fit = locate_corner(image, window=self._window(anchor),
+                                             params=self._straight,
+                                             lens=self._lens_for(for_equations=True))
                 except ValueError:  # the window fell off the image: search it whole
                     res, fit = CornerResult.invalid("outside-window"), None
                 if res.valid:
                     self._seed = self._reference = fit
                     return res
         self.n_full += 1
-        res, fit = locate_corner(image, params=ex, lens=self._lens_for(image, for_equations=False),
-                                 lens_equations=True)
+        res, fit = self._full_search(image)
         self._seed = self._reference = fit
         return res
 
-    def update(self, image: np.ndarray, predicted_px: np.ndarray | None = None) -> CornerResult:
-        """Track the corner in ``image`` (H, W) uint8; ``predicted_px`` (2,) optional px."""
+    def update(self, image: np.ndarray, predicted_px: np.ndarray | None = None, *,
+               origin_px: tuple[float, float] | None = None) -> CornerResult:
+        """Track the corner in ``image`` (H, W) uint8; ``predicted_px`` (2,) optional px.
+
+        ``origin_px`` (x0, y0): where ``image`` lies in the camera's frame when it is only a
+        window of it (the lens is centred on the frame, not on the window); without it an
+        image smaller than the frame is tracked with straight edges (its place is unknown).
+        """
+        self._set_geometry(image, origin_px)
         anchor = self.last_valid_px if predicted_px is None else np.asarray(predicted_px, float)
         if anchor is not None and (anchor.shape != (2,) or not np.all(np.isfinite(anchor))):
             raise ValueError(f"predicted_px must be 2 finite px values, got {predicted_px!r}")
