@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from common.vision import ExtractorParams, extract_corner
+from common.vision import ExtractorParams, calibrate_lens, extract_corner
 from common.vision.lens import LensStats, RadialLens, edge_normal_equations
 from common.vision.subpixel import robust_line_fit
 from tests.vision_fixture import (
@@ -209,3 +209,11 @@ def test_a_known_lens_straightens_bent_edges_in_a_window():
     assert straight.valid and known.valid
     assert _err(known, truth) < 0.1
     assert _err(known, truth) < 0.5 * _err(straight, truth), (known, straight)
+
+
+def test_lens_calibration_without_a_corner_says_so():
+    blank = finish(np.full((200, 240), 120.0))
+    cal = calibrate_lens([blank, corner_image(seed=2)])  # the fixture's edges are too short
+    assert cal.k is None and cal.edges == 0 and cal.frames == 1 and cal.stderr == np.inf
+    with pytest.raises(ValueError, match="iterations"):
+        calibrate_lens([blank], iterations=0)
