@@ -59,8 +59,9 @@ class ExtractorParams:
     surroundings, "bright" if brighter, "any" to accept either.
 
     ``lens_k``: the lens's radial distortion as the dimensionless division-model coefficient
-    about the image centre (:class:`common.vision.lens.RadialLens`; ~0.011 for the sim's
-    default lens), when known, e.g. from :func:`common.vision.lens.calibrate` or a
+    about the image centre (:class:`common.vision.lens.RadialLens`; < 0 for barrel distortion,
+    about -0.0106 for the sim's default lens), when known, e.g. from
+    :func:`common.vision.calibrate.calibrate_lens` or a
     :class:`~common.vision.tracker.CornerTracker`'s ``lens_k``; the edges are then straight
     lines through the undistorted samples. None (default): straight image edges, except that
     with ``lens_from_frame`` a whole-frame search estimates ``k`` from the frame's own two edges

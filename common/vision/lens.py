@@ -2,15 +2,17 @@
 
 The cameras are uncalibrated: nothing here reads a camera model. A straight scene edge is a
 straight image line only through a lens without distortion; through a real lens it is bent, and
-a line fitted beyond the rounded tip and extrapolated to the corner misses it. The one-parameter
+a line fitted beyond the rounded tip and extrapolated to the corner misses it (paper section 4:
+the corner is the intersection of the monitored edges). The one-parameter
 *division model* (Fitzgibbon 2001) about the image centre ``c``
 
     p_u = c + (p_d - c) / (1 + k rho^2),    rho = |p_d - c| / R,   R = half the image diagonal
 
 maps distorted pixels ``p_d`` to "undistorted" pixels ``p_u`` in which straight scene edges are
-straight (``k > 0`` undoes barrel distortion; for Brown's ``x_d = x_u (1 + k1 r_u^2)`` with focal
-length ``f`` px, ``k ~ -k1 (R / f)^2``). Its inverse is closed-form (the root of
-``k r_u r_d^2 / R^2 - r_d + r_u = 0`` that tends to ``r_u`` as ``k -> 0``):
+straight (``k < 0`` for barrel distortion; for Brown's ``x_d = x_u (1 + k1 r_u^2)`` with focal
+length ``f`` px, ``x_u ~ x_d (1 - k1 r_d^2)``, so ``k ~ k1 (R / f)^2`` to first order). Its
+inverse is closed-form (the root of ``k r_u r_d^2 / R^2 - r_d + r_u = 0`` that tends to ``r_u``
+as ``k -> 0``):
 
     r_d = 2 r_u / (1 + sqrt(1 - 4 k r_u^2 / R^2))
 
