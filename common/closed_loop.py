@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from common.config import CameraConfig
 from common.control import ServoConfig, ServoController
 from common.fusion import predicted_rsol_mm_deg
 from common.jacobian import JacobianModel, ModelRejected, build_model
@@ -339,7 +340,7 @@ def train(*, seed: int = 0, vision: bool = False, plan: TrainingPlan | None = No
           cell: SimCell | None = None, krc_config: KrcConfig | None = None,
           disturbances: DisturbanceConfig = TRAIN_DISTURBANCES,
           outliers: PlantedOutliers | None = None, max_cycles: int = 20000,
-          ahead: bool = True, frame_every: int = 1) -> TrainingRun:
+          ahead: bool = True, frame_every: int = CameraConfig.frame_every) -> TrainingRun:
     """Run the training sequence (paper section 3-4) with the car at its nominal pose.
 
     Disturbances (``vision``) or planted outliers (fast mode) are on throughout; ``ahead``:
@@ -361,7 +362,8 @@ def run_scenario(*, seed: int = 0,
                  outliers: PlantedOutliers | None = None,
                  servo_outliers: PlantedOutliers = SERVO_OUTLIERS,
                  servo_disturbances: DisturbanceConfig = SERVO_DISTURBANCES,
-                 ahead: bool = True, frame_every: int = 1) -> ScenarioResult:
+                 ahead: bool = True,
+                 frame_every: int = CameraConfig.frame_every) -> ScenarioResult:
     """Train (or reuse ``training``), fit J with ``estimator`` ("gm", "gm-paper", "ls") and
     scale ``fit_sigma_px2`` (None: the estimator's automatic one), then servo
     ``servo_cycles`` cycles from ``initial_error_mm_rad`` (mm, rad) with disturbances.

@@ -265,7 +265,17 @@ class FusionServo:
                             corner.reason):
             self.arrived.setdefault(corner.ipoc, set()).add(corner.camera)
 
+    @property
+    def frames_flowing(self) -> bool:
+        """Every camera waited for has sent a corner since the start (one that has not may
+        have missed the states so far: a lockstep cell would wait ``--lockstep-wait-s``
+        for frames that never come)."""
+        return all(c in self.watchdog.last_seq for c in self.watchdog.awaited())
+
     def _wait_s(self, state: RobotState) -> float:
+        """How long a state's cycle waits for its frames (none until they flow)."""
+        if not self.frames_flowing:
+            return 0.0
         return self.lockstep_wait_s if state.mode == "lockstep" else self.budget_s
 
     def _new_state(self, state: RobotState) -> None:
@@ -312,7 +322,7 @@ class FusionServo:
 
     def _open_after(self, state: RobotState) -> None:
         """Ahead: the next correction to send is for the cycle after ``state``'s."""
-        deadline = (time.monotonic() + self.lockstep_wait_s if state.mode == "lockstep"
+        deadline = (time.monotonic() + self._wait_s(state) if state.mode == "lockstep"
                     else float("inf"))
         self.cycle, self.following = self._cycle_for(state.ipoc + 1, state, deadline), None
 
@@ -324,7 +334,8 @@ class FusionServo:
                     cycle.frames.ipoc, set()):
                 if time.monotonic() < cycle.deadline:
                     return
-                self.late_answers += self.ahead  # same-cycle counts a state overtaking it
+                # same-cycle counts a state overtaking it instead
+                self.late_answers += self.ahead and self.frames_flowing
             self._answer()
 
     def _answer(self) -> None:

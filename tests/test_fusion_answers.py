@@ -5,7 +5,7 @@ cycles without one (camera.frame_every), the start of the pipeline, and the answ
 import numpy as np
 
 from common.config import CellConfig
-from common.fusion import FusionCore
+from common.fusion import CameraWatchdog, FusionCore
 from common.messages import CameraCorner, RobotCorrection, RobotState
 from common.pose import add_correction
 from services.fusion_servo import FusionServo
@@ -61,6 +61,8 @@ def make_servo(frame_every: int = 1, budget_s: float = 0.006) -> tuple[FusionSer
     bus = StandInBus()
     servo = FusionServo(bus, core, model_path=None, budget_s=budget_s, lockstep_wait_s=2.0,
                         recording=None, frame_every=frame_every)
+    for cam in (1, 2, 3, 4):  # every camera heard once, as after start-up (see the last test)
+        servo.watchdog.heard(cam, 0, 0)
     return servo, bus
 
 
@@ -133,3 +135,16 @@ def test_a_cycle_whose_frames_are_late_is_answered_when_its_state_came_and_the_b
     feed_corners(servo, 2, cameras=(4,))  # too late to count: stale
     assert servo.grouper.counters.stale == 1
     assert len({c.ipoc for c in bus.corrections()}) == len(bus.corrections())  # one each
+
+
+def test_until_the_cameras_are_heard_for_a_whole_cycle_states_are_answered_at_once():
+    servo, bus = make_servo()
+    servo.watchdog = CameraWatchdog(silent_after=5)  # just started: no camera heard yet
+    feed_state(servo, state(1, mode="lockstep"))
+    assert [c.ipoc for c in bus.corrections()] == [1]  # no 2 s wait for frames never coming
+    feed_corners(servo, 1, cameras=(1, 2, 3, 4))  # late corners of 1: now they flow
+    assert servo.frames_flowing and servo.late_answers == 0
+    feed_state(servo, state(2, mode="lockstep"))
+    assert [c.ipoc for c in bus.corrections()] == [1]  # waits for the frames of 2 now
+    feed_corners(servo, 2)
+    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3]

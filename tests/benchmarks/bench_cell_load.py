@@ -27,7 +27,7 @@ docs/BENCHMARKS.md is rendered from every run stored there, so the 10,000-cycle 
 
 Run from the repository root::
 
-    /work/venv/bin/python tests/benchmarks/bench_cell_load.py                 # normal + rt50
+    /work/venv/bin/python tests/benchmarks/bench_cell_load.py   # normal, every-frame, same-cycle
     /work/venv/bin/python tests/benchmarks/bench_cell_load.py --runs hog hog-rt50
     /work/venv/bin/python tests/benchmarks/bench_cell_load.py --runs normal --minutes 10
 """
@@ -66,12 +66,31 @@ FAST = ROOT / "tests" / "data" / "cell-fast.toml"
 CYCLE_S = 0.012
 RESULTS = Path(tempfile.gettempdir()) / "ibvs-bench-cell-load.json"
 NO_LIMIT = ("--max-late", "1000000")
-RUNS = {  # name: (adapter flags, hog on); without a hog the late limit is lifted to count all
-    "normal": (NO_LIMIT, False),
-    "rt50": (("--rt-priority", "50", *NO_LIMIT), False),
-    "hog": ((), True),
-    "hog-rt50": (("--rt-priority", "50"), True),
+RUNS = {  # name: (adapter flags, servo flags, hog on, camera.frame_every); without a hog the
+    # late limit is lifted to count every late cycle
+    "normal": (NO_LIMIT, (), False, 2),
+    "every-frame": (NO_LIMIT, (), False, 1),
+    "same-cycle": (NO_LIMIT, ("--answer", "same-cycle"), False, 1),
+    "rt50": (("--rt-priority", "50", *NO_LIMIT), (), False, 2),
+    "hog": ((), (), True, 2),
+    "hog-rt50": (("--rt-priority", "50"), (), True, 2),
 }
+"""``normal``: the cell as configured (a frame every 2nd cycle, the servo answering ahead);
+``every-frame``: a frame every cycle; ``same-cycle``: a frame every cycle and each cycle
+answered from its own frames (the design before the pipelined answer, as a baseline)."""
+
+
+def config_with_frame_every(config: Path, frame_every: int, work: Path) -> Path:
+    """``config`` with ``[camera] frame_every`` set (the file's own value is replaced)."""
+    from services.cellconfig import read_toml
+
+    if "camera" in read_toml(config, "cell config"):
+        raise SystemExit(f"{config}: has a [camera] table; set frame_every there instead")
+    out = work / f"{config.stem}-every{frame_every}.toml"
+    out.write_text(config.read_text() + f"\n[camera]\nframe_every = {frame_every}\n")
+    return out
+
+
 HOG = """
 import os, sys, time
 os.sched_setaffinity(0, {int(sys.argv[2])})
@@ -271,9 +290,10 @@ def _wait_window(cell: CellRun, cycles: int, meter: ProcessMeter, rss_every_s: f
 def measure(name: str, model: Path, config: Path, cycles: int, hog_core: int,
             rss_every_s: float) -> dict:
     """One realtime cell run; its figures as plain data."""
-    flags, hog = RUNS[name]
+    flags, servo_flags, hog, frame_every = RUNS[name]
+    config = config_with_frame_every(config, frame_every, model.parent)
     spec = CellSpec(lockstep=False, seed=3, config=config, model=model,
-                    extra_args={"robot-adapter": flags} if flags else {})
+                    extra_args={"robot-adapter": flags, "fusion-servo": servo_flags})
     pinger = BarePinger()
     probe = CorrectionProbe()
     hog_proc = None
@@ -300,7 +320,9 @@ def measure(name: str, model: Path, config: Path, cycles: int, hog_core: int,
             end_hog(hog_proc)
         pinger.close()
     pub_us, rec_us, unanswered = probe.latencies_us(first, last)
-    return {"name": name, "flags": list(flags), "hog": hog, "cycles": last - first + 1,
+    return {"name": name, "flags": list(flags), "servo_flags": list(servo_flags),
+            "frame_every": frame_every, "hog": hog, "cycles": last - first + 1,
+            "ahead_share": float(np.mean(pub_us < 0)) if pub_us.size else 0.0,
             "load": os.getloadavg(), "time": time.strftime("%Y-%m-%d %H:%M"),
             "late": _delta(status0, status1, "late_total"),
             "accepted": _delta(status0, status1, "accepted"),
@@ -370,9 +392,11 @@ def report(results: list[dict], commands: list[str]) -> str:
         total = sum(u["cores"] for u in r["usage"].values())
         p99_ms = r["state_to_corr_pub_us"]["p99"] / 1e3
         met = r["late"] == 0 and r["skipped"] == 0 and p99_ms <= 3.0 and total < 1.2
+        answer = "same-cycle" if "same-cycle" in r.get("servo_flags", []) else "ahead"
         rows.append([_label(r), r["time"], " ".join(f"{v:.1f}" for v in r["load"]),
-                     r["cycles"], r["late"], r["skipped"], r["unanswered"],
-                     f"{p99_ms:.2f}", f"{total:.2f}", "yes" if met else "**no**"])
+                     r.get("frame_every", 1), answer, r["cycles"], r["late"], r["skipped"],
+                     r["unanswered"], f"{p99_ms:.2f}", f"{100 * r.get('ahead_share', 0):.0f} %",
+                     f"{total:.2f}", "yes" if met else "**no**"])
         lat_rows.append([_label(r), _lat(r["state_to_corr_pub_us"]),
                          _lat(r["adapter_latency_us"]), _lat(r["state_to_corr_probe_us"]),
                          _lat(r["bare_oneway_us"]), _lat(r["bare_rtt_us"])])
@@ -391,9 +415,9 @@ def report(results: list[dict], commands: list[str]) -> str:
     mem_rows = [[_label(r)] + [_rss(r["usage"].get(n)) for n in names] for r in results]
     return BODY.format(
         commands="\n".join(f"    {c}" for c in commands),
-        summary=markdown_table(["run", "when", "load 1/5/15", "cycles", "late", "skipped",
-                                "unanswered (probe)", "p99 ms", "cell cores", "targets met"],
-                               rows),
+        summary=markdown_table(["run", "when", "load 1/5/15", "frame every", "answer",
+                                "cycles", "late", "skipped", "unanswered (probe)", "p99 ms",
+                                "sent before its state", "cell cores", "targets met"], rows),
         latency=markdown_table(["run", "state -> correction sent", "correction -> adapter",
                                 "state -> correction at probe", "bare one-way",
                                 "bare round trip"], lat_rows),
@@ -450,9 +474,12 @@ Latency p50 / p99 / max in ms:
 {latency}
 
 "state -> correction sent": the correction's `t_ns` minus its state's `t_ns` (both stamped by
-the publishers at send, same host clock): state transport + grouping of the four corners +
-servo law. The servo answers when all four corners are in, or 7 ms after the state at the
-latest (`--answer-budget-ms`). "correction -> adapter": the adapter's own figure (correction
+the publishers at send, same host clock); negative: sent before its state. Answering `ahead`
+(the default), the servo sends cycle n's correction as soon as the corners of the frames of
+cycle n-1 are in (on a cycle without a frame, at once when state n-1 arrives, from the newest
+frames); one not sent when state n arrives goes out at the latest 6 ms later
+(`--answer-budget-ms`). `same-cycle`: when the four corners of cycle n are in, or 6 ms after
+state n. "correction -> adapter": the adapter's own figure (correction
 `t_ns` -> receipt in its callback, its last 8192 cycles). "at probe": the correction's receipt
 in this script (a client of the router: one hop more than the adapter).
 
@@ -460,7 +487,7 @@ CPU in cores (CPU seconds / wall seconds over the window, user + system, `psutil
 
 {cpu}
 
-Camera workers: corners published in the window (of one per cycle) and CPU ms per corner
+Camera workers: corners published in the window (one per `frame every` cycles) and CPU ms per corner
 (the window's CPU seconds over its corners):
 
 {frames}
@@ -493,7 +520,8 @@ def store_result(path: Path, result: dict) -> list[dict]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--runs", nargs="+", choices=list(RUNS), default=["normal", "rt50"])
+    ap.add_argument("--runs", nargs="+", choices=list(RUNS),
+                    default=["normal", "every-frame", "same-cycle"])
     ap.add_argument("--cycles", type=int, default=10_000, help="cycles in each run's window")
     ap.add_argument("--minutes", type=float, default=None,
                     help="a window of this many minutes instead of --cycles (memory runs)")

@@ -1,11 +1,11 @@
 """Benchmark of the RSI XML over UDP link (robot-adapter ``--backend rsi-udp``).
 
 1. Answer time: the adapter (realtime) against this script as a Python UDP controller. Every
-   12 ms (drift-free) the script sends a ``<Rob>``; a responder thread in the script answers the
-   adapter's ``robot/state`` for it with a ``robot/correction`` at once (the adapter refuses
-   corrections for cycles it has not published, so one cannot be sent ahead), and the figure
-   is ``<Rob>`` in to ``<Sen>`` out including that Zenoh round trip; then sends a ``<Rob>``
-   (RIst, RSol, AIPos, ASPos, Delay, IPOC) and waits for the ``<Sen>``. Figures: packet
+   12 ms (drift-free) the script sends a ``<Rob>`` (RIst, RSol, AIPos, ASPos, Delay, IPOC) and
+   waits for the ``<Sen>``; a responder thread in the script answers the adapter's
+   ``robot/state`` of cycle n with the ``robot/correction`` of cycle n+1 at once, as the
+   fusion-servo does answering ahead (the adapter takes a correction one cycle before its
+   state), so the correction is already there when the ``<Rob>`` of n+1 comes in. Figures: packet
    received to answer sent, measured inside the adapter (``status`` -> ``answer_us``); the
    round trip seen by the peer (both sides' Python, two loopback hops); and how many answers
    carried the correction (not the zero fallback). Target: p99 <= 1 ms.
@@ -102,13 +102,14 @@ def _rkorr(ipoc: int) -> tuple[float, ...]:
 
 
 def _answer_states(states: queue.SimpleQueue, pub, stop: threading.Event) -> None:
-    """A servo that answers every robot/state at once (off the Zenoh callback thread)."""
+    """A servo that answers every robot/state ahead: the next cycle's correction at once
+    (off the Zenoh callback thread)."""
     while not stop.is_set():
         try:
             ipoc = states.get(timeout=0.1)
         except queue.Empty:
             continue
-        pub.put(RobotCorrection(ipoc=ipoc, rkorr=_rkorr(ipoc)))
+        pub.put(RobotCorrection(ipoc=ipoc + 1, rkorr=_rkorr(ipoc + 1)))
 
 
 def answer_time(cycles: int) -> dict:
