@@ -434,7 +434,8 @@ class RobotCorrection(Message):
 
     KEY: ClassVar[str] = "robot/correction"
 
-    ipoc: int = spec(_IPOC, "the cycle this correction answers")
+    ipoc: int = spec(_IPOC, "the cycle this correction is for; it may come up to one cycle "
+                     "before that cycle's state (the servo answers ahead)")
     rkorr: tuple[float, ...] = spec(
         Vec(6), "relative correction for this cycle, added to RSol: [X, Y, Z] mm, "
         "[A, B, C] deg, BASE frame; never NaN")
