@@ -31,6 +31,7 @@ import numpy as np
 from common.errors import UserError
 from common.messages import Command, Reply, RobotState, ServoStatus, SimTruth, TrainResult
 from services.bus import Bus, BusConfig
+from services.launch import die_with_parent
 
 REPO = Path(__file__).resolve().parents[1]
 CAMERAS = ("camera-1", "camera-2", "camera-3", "camera-4")
@@ -201,8 +202,11 @@ class CellRun:
         cmd = [sys.executable, "-m", "services.cli", "launch", "--host", str(host),
                "--log-dir", str(self.log_dir)]
         with open(self.launcher_out, "wb") as out:
+            # SIGTERM to the launcher if this process dies (a test killed by a timeout):
+            # it then stops the cell as on any SIGTERM, never left running on its own
             self.launcher = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
-                                             stdin=subprocess.DEVNULL, start_new_session=True)
+                                             stdin=subprocess.DEVNULL, start_new_session=True,
+                                             preexec_fn=die_with_parent)
         try:
             self.bus = Bus(self.cell, "client", BusConfig(connect=(self.endpoint,)),
                            alive=False)

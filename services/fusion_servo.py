@@ -86,6 +86,8 @@ log = logging.getLogger("fusion-servo")
 PROGRESS_EVERY_CYCLES = 25
 CORNER_AHEAD_CYCLES = 2
 """A corner may be this many cycles ahead of the newest state seen (it is queued behind it)."""
+STARTUP_WAIT_S = 0.2
+"""Until every camera has been heard once, a cycle waits at most this long for frames."""
 CORNER_HEARD_CYCLES = 50
 """A corner older than this many cycles does not count as a heartbeat (a replay)."""
 
@@ -273,10 +275,10 @@ class FusionServo:
         return all(c in self.watchdog.last_seq for c in self.watchdog.awaited())
 
     def _wait_s(self, state: RobotState) -> float:
-        """How long a state's cycle waits for its frames (none until they flow)."""
-        if not self.frames_flowing:
-            return 0.0
-        return self.lockstep_wait_s if state.mode == "lockstep" else self.budget_s
+        """How long a state's cycle waits for its frames (at most ``STARTUP_WAIT_S`` until
+        they flow: long enough for a frame, short of the adapter's lockstep timeout)."""
+        wait = self.lockstep_wait_s if state.mode == "lockstep" else self.budget_s
+        return wait if self.frames_flowing else min(wait, STARTUP_WAIT_S)
 
     def _new_state(self, state: RobotState) -> None:
         """A state of the adapter's stream came: it sets a deadline or opens a cycle."""
@@ -334,8 +336,7 @@ class FusionServo:
                     cycle.frames.ipoc, set()):
                 if time.monotonic() < cycle.deadline:
                     return
-                # same-cycle counts a state overtaking it instead
-                self.late_answers += self.ahead and self.frames_flowing
+                self.late_answers += self.ahead  # same-cycle counts a state overtaking it
             self._answer()
 
     def _answer(self) -> None:

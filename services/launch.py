@@ -125,7 +125,7 @@ class Launcher:
         env = dict(os.environ, PYTHONUNBUFFERED="1", IBVS_SERVICE_NAME=child.service.name)
         child.process = subprocess.Popen(child.argv, stdout=child.log, stderr=subprocess.STDOUT,
                                          stdin=subprocess.DEVNULL, start_new_session=True,
-                                         env=env, preexec_fn=_die_with_launcher)
+                                         env=env, preexec_fn=die_with_parent)
         child.started_at = time.monotonic()
         child.restart_at = None
         self.echo(f"[launch] {child.service.name}: started, pid {child.process.pid}")
@@ -190,8 +190,8 @@ class Launcher:
         return proc.returncode
 
 
-def _die_with_launcher() -> None:
-    """In the child before exec: get SIGTERM when the launcher dies, even by SIGKILL (Linux
+def die_with_parent() -> None:
+    """In the child before exec: get SIGTERM when the parent dies, even by SIGKILL (Linux
     ``PR_SET_PDEATHSIG``), so a killed launcher never leaves services running."""
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)

@@ -2,13 +2,15 @@
 waits): ahead (cycle n from the state and frames of n-1, RSol predicted), the frames reused on
 cycles without one (camera.frame_every), the start of the pipeline, and the answer budget."""
 
+import time
+
 import numpy as np
 
 from common.config import CellConfig
 from common.fusion import CameraWatchdog, FusionCore
 from common.messages import CameraCorner, RobotCorrection, RobotState
 from common.pose import add_correction
-from services.fusion_servo import FusionServo
+from services.fusion_servo import STARTUP_WAIT_S, FusionServo
 
 POSE = (1500.0, 0.0, 1300.0, 0.0, 0.0, 180.0)
 
@@ -137,14 +139,12 @@ def test_a_cycle_whose_frames_are_late_is_answered_when_its_state_came_and_the_b
     assert len({c.ipoc for c in bus.corrections()}) == len(bus.corrections())  # one each
 
 
-def test_until_the_cameras_are_heard_for_a_whole_cycle_states_are_answered_at_once():
+def test_until_every_camera_was_heard_once_a_cycle_waits_briefly_for_frames():
     servo, bus = make_servo()
     servo.watchdog = CameraWatchdog(silent_after=5)  # just started: no camera heard yet
-    feed_state(servo, state(1, mode="lockstep"))
-    assert [c.ipoc for c in bus.corrections()] == [1]  # no 2 s wait for frames never coming
-    feed_corners(servo, 1, cameras=(1, 2, 3, 4))  # late corners of 1: now they flow
-    assert servo.frames_flowing and servo.late_answers == 0
+    feed_state(servo, state(1, mode="lockstep"))  # the cameras may have missed it
+    assert servo.cycle.deadline - time.monotonic() <= STARTUP_WAIT_S  # not lockstep's 2 s
+    feed_corners(servo, 1, cameras=(1, 2, 3, 4))
+    assert servo.frames_flowing and [c.ipoc for c in bus.corrections()] == [1, 2]
     feed_state(servo, state(2, mode="lockstep"))
-    assert [c.ipoc for c in bus.corrections()] == [1]  # waits for the frames of 2 now
-    feed_corners(servo, 2)
-    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3]
+    assert servo.cycle.deadline - time.monotonic() > 1.0  # now the full lockstep wait
