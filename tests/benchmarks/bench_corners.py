@@ -1,6 +1,6 @@
 """Benchmark of the corner extractor (issue 3 targets) on frames of the simulated cell.
 
-Run from the repository root: ``python tests/benchmarks/bench_corners.py``. Writes the
+Run from the repository root: ``python -m tests.benchmarks.bench_corners``. Writes the
 ``corners`` section of docs/BENCHMARKS.md. Single thread (``cv2.setNumThreads(1)``).
 
 * accuracy on undisturbed frames (rounded corners, both polarities, the four cameras, random
@@ -350,7 +350,7 @@ def main() -> None:
         f"Benchmark wall time {time.perf_counter() - t0:.0f} s.",
     ])
     path = write_section("corners", "Corner extractor", body,
-                         command="python tests/benchmarks/bench_corners.py")
+                         command="python -m tests.benchmarks.bench_corners")
     print(body)
     print(f"wrote {path}")
 
