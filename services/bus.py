@@ -47,6 +47,12 @@ then links every peer to every other)."""
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 """Default listener: loopback only, a free port chosen by the OS."""
 MSGPACK = zenoh.Encoding("application/msgpack")
+REAL_TIME_QUEUE_BATCHES = 8
+"""Transmit queue of the real-time priority, in batches (Zenoh's default: 2). Realtime
+publishers are express (a batch per message) and drop when the queue stays full for 1 ms; on
+a loaded machine a sender's link task may not run for that long while the servo sends two
+corrections back to back (answering ahead), and a lost correction is a late cycle. Eight
+batches of a few hundred bytes each cost nothing. (deploy/zenoh/host.json5 sets the same.)"""
 MODES = ("peer", "client", "router")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/(\[[^\]]+\]|[^:/\[\]]+):(\d{1,5})"
                        r"(#.*)?$|^unixsock-stream/.+$")
@@ -125,7 +131,8 @@ class BusConfig:
             overrides = {"mode": self.mode, "listen/endpoints": listen,
                          "connect/endpoints": connect,
                          "scouting/multicast/enabled": self.multicast,
-                         "scouting/gossip/enabled": True}
+                         "scouting/gossip/enabled": True,
+                         "transport/link/tx/queue/size/real_time": REAL_TIME_QUEUE_BATCHES}
         for key, value in overrides.items():
             conf.insert_json5(key, json.dumps(list(value) if isinstance(value, tuple)
                                               else value))
