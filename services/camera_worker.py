@@ -131,7 +131,8 @@ class CornerPipeline:
         last = self.tracker.last_valid_px
         origin = np.asarray(grabbed.origin_px, float)
         result = self.tracker.update(grabbed.image,
-                                     None if predicted is None else predicted - origin)
+                                     None if predicted is None else predicted - origin,
+                                     origin_px=grabbed.origin_px)  # the lens is centred
         if result.valid:
             corner_px = np.array([result.x, result.y], float) + origin
             self.tracker.last_valid_px = corner_px  # the tracker's anchor, in frame pixels
