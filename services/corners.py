@@ -3,7 +3,9 @@ image files.
 
 One result per file, in order. With ``--json`` one JSON object per line: ``file``, ``x``,
 ``y`` (px, null when invalid), ``valid``, ``quality``, ``reason`` and the extractor's
-diagnostics. A file that cannot be read as an image gives a line with ``valid: false``,
+diagnostics. The lens: ``--lens-k K`` if known, else a whole-frame search estimates it from the
+frame's own two edges (plumb-line, :mod:`common.vision.lens`); ``--straight`` for none.
+A file that cannot be read as an image gives a line with ``valid: false``,
 ``reason: "unreadable"`` and an ``error`` saying why; the other files still run. Exit status
 0 if every file was read, 1 if some could not be.
 """
@@ -32,6 +34,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="search only this window (px); default: the whole frame")
     parser.add_argument("--polarity", choices=POLARITIES, default="any",
                         help="the corner's wedge darker ('dark') or brighter than around")
+    lens = parser.add_mutually_exclusive_group()
+    lens.add_argument("--lens-k", type=float, default=None, metavar="K",
+                      help="the camera's radial distortion (dimensionless division "
+                           "coefficient, e.g. -0.0106; centred on the image: whole frames "
+                           "only); default: a whole-frame search estimates it from the "
+                           "frame's own edges")
+    lens.add_argument("--straight", action="store_true",
+                      help="fit straight edges, no lens correction (for cropped images, "
+                           "whose centre is not the lens's)")
 
 
 def _read_grey(path: str) -> np.ndarray | str:
@@ -86,7 +97,8 @@ def _table_line(rec: dict[str, object]) -> str:
 def run(args: argparse.Namespace) -> int:
     """Extract the corner of each file; print JSON lines or a table; 1 if any was unreadable."""
     try:
-        params = ExtractorParams(polarity=args.polarity)
+        params = ExtractorParams(polarity=args.polarity, lens_k=args.lens_k,
+                                 lens_from_frame=not args.straight)
     except ValueError as exc:
         raise UserError(str(exc)) from exc
     if not args.json:

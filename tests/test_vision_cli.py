@@ -48,3 +48,23 @@ def test_table_output(tmp_path, capsys):
     out = capsys.readouterr().out.splitlines()
     assert out[0].split()[:3] == ["file", "x_px", "y_px"]
     assert "yes" in out[1] and "97.3" in out[1]
+
+
+def test_lens_flags_reach_the_extractor_and_exclude_each_other(tmp_path, capsys):
+    good = _write(tmp_path, "corner.png", corner_image(corner_px=(97.3, 81.6)))
+    found = {}
+    for flags in ((), ("--straight",), ("--lens-k", "-0.5")):
+        assert cli.main(["corners", good, "--json", *flags]) == 0
+        found[flags] = json.loads(capsys.readouterr().out)
+    # straight edges, and the frame's own (near-zero) lens, both find the true corner
+    assert abs(found[()]["x"] - 97.3) < 0.1 and abs(found[("--straight",)]["x"] - 97.3) < 0.1
+    # a strong lens that is not this image's bends its straight edges: another corner
+    lensed, straight = found[("--lens-k", "-0.5")], found[("--straight",)]
+    assert not lensed["valid"] or (abs(lensed["x"] - straight["x"])
+                                   + abs(lensed["y"] - straight["y"]) > 0.02)
+    try:
+        cli.main(["corners", good, "--straight", "--lens-k", "-0.01"])
+    except SystemExit as exc:
+        assert exc.code == 2
+    else:
+        raise AssertionError("--straight with --lens-k was accepted")
