@@ -103,9 +103,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ahead: cycle n's correction from the frames of cycle n-1, sent "
                              "before state n when they are in (default); same-cycle: from "
                              "the frames of cycle n")
-    parser.add_argument("--answer-budget-ms", type=float, default=6.0,
+    parser.add_argument("--answer-budget-ms", type=float, default=None,
                         help="realtime: answer a cycle this long after its state at the "
-                             "latest, with the corners that came (default 6 ms of the 12)")
+                             "latest (ahead: from the newest frames that all came; default "
+                             "2 ms; same-cycle: with the corners that came, default 6 ms)")
     parser.add_argument("--lockstep-wait-s", type=float, default=2.0,
                         help="lockstep: wait this long for a cycle's four corners")
     parser.add_argument("--silent-after", type=int, default=5, metavar="N",
@@ -165,6 +166,7 @@ class FusionServo:
         self.following: RobotState | None = None  # ahead: the state after self.cycle's
         self.last_sent: tuple[int, np.ndarray] | None = None  # (ipoc, rkorr mm/deg)
         self.dropped_answers = 0
+        self.older_frame_answers = 0
         self.budget_s, self.lockstep_wait_s, self.recording = budget_s, lockstep_wait_s, recording
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.grouper = CornerGrouper(max_pending=32)
@@ -214,6 +216,7 @@ class FusionServo:
         grouper's state; a ``status`` query answers from :attr:`last_counters`)."""
         return {**dataclasses.asdict(self.core.counters),
                 "late_answers": self.late_answers, "dropped_answers": self.dropped_answers,
+                "older_frame_answers": self.older_frame_answers,
                 "internal_errors": self.internal_errors,
                 "bus_rejects": sum(self.bus.rejects.values()),
                 "stale_corners": self.grouper.counters.stale,
@@ -298,6 +301,23 @@ class FusionServo:
         frames, group = self.last_frames or (state, NO_FRAMES)
         return _Cycle(ipoc, state, frames, deadline, group)
 
+    def _frames_in(self, ipoc: int) -> bool:
+        """Every camera waited for has sent its corner of the frames of ``ipoc``."""
+        return set(self.watchdog.awaited()) <= self.arrived.get(ipoc, set())
+
+    def _older_frames(self, cycle: _Cycle) -> bool:
+        """Ahead, at the deadline without all of its frames: answer from the newest frames
+        that all came instead, if they are at most two frames older (a camera that is late
+        once is late, not lost; the watchdog counts the cycle as it closes). True if so."""
+        last = self.last_frames
+        if not self.ahead or last is None or not last[1].complete \
+                or cycle.frames.ipoc - last[0].ipoc > 2 * self.frame_every:
+            return False
+        cycle.frames, cycle.group = last
+        self.watchdog.close()
+        self.older_frame_answers += 1
+        return True
+
     def _new_state_ahead(self, state: RobotState) -> None:
         """State n. Its correction was sent ahead: the next one (n+1, from the state of n and
         the newest frames) is opened. It is still being waited for: it is due
@@ -332,11 +352,11 @@ class FusionServo:
         """Answer while the cycle in wait is ready (its frames in) or due."""
         while self.cycle is not None:
             cycle = self.cycle
-            if cycle.group is None and not set(self.watchdog.awaited()) <= self.arrived.get(
-                    cycle.frames.ipoc, set()):
+            if cycle.group is None and not self._frames_in(cycle.frames.ipoc):
                 if time.monotonic() < cycle.deadline:
                     return
-                self.late_answers += self.ahead  # same-cycle counts a state overtaking it
+                if not self._older_frames(cycle):
+                    self.late_answers += self.ahead  # same-cycle: a state overtaking it
             self._answer()
 
     def _answer(self) -> None:
@@ -448,7 +468,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"model {model_path}: {exc}") from None
     stop = install_signal_handlers()
     with Bus(args.cell, "fusion-servo", bus_config_from_args(args)) as bus:
-        service = FusionServo(bus, core, model_path, budget_s=args.answer_budget_ms / 1000.0,
+        budget_ms = args.answer_budget_ms
+        if budget_ms is None:
+            budget_ms = 2.0 if args.answer == "ahead" else 6.0
+        service = FusionServo(bus, core, model_path, budget_s=budget_ms / 1000.0,
                               lockstep_wait_s=args.lockstep_wait_s, recording=args.recording,
                               silent_after=args.silent_after, answer=args.answer,
                               frame_every=cfg.camera.frame_every)

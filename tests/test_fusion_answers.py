@@ -123,20 +123,35 @@ def test_cycles_without_a_frame_reuse_the_newest_frames_at_once():
     assert [c.ipoc for c in bus.corrections()][-1] == 5 and servo.core.calls[-1][:2] == (5, 4)
 
 
-def test_a_cycle_whose_frames_are_late_is_answered_when_its_state_came_and_the_budget_ran():
-    servo, bus = make_servo(budget_s=60.0)
+def late_frames_of_cycle_2(servo: FusionServo) -> None:
+    """Cycles 1 and 2 answered; the frames of 2 miss camera 4; state 3 comes with no budget."""
     feed_state(servo, state(1))
     feed_corners(servo, 1)
     feed_state(servo, state(2))
     feed_corners(servo, 2, cameras=(1, 2, 3))  # camera 4 of cycle 2 is late
-    assert [c.ipoc for c in bus.corrections()] == [1, 2]  # cycle 3's state is not here yet
     servo.budget_s = 0.0
+
+
+def test_a_cycle_whose_frames_are_late_is_answered_from_the_newest_complete_frames():
+    servo, bus = make_servo(budget_s=60.0)
+    late_frames_of_cycle_2(servo)
+    assert [c.ipoc for c in bus.corrections()] == [1, 2]  # cycle 3's state is not here yet
     feed_state(servo, state(3))  # now it is, and the budget (0 s) is used up: sent
     assert [c.ipoc for c in bus.corrections()] == [1, 2, 3]
-    assert servo.late_answers == 1 and servo.core.calls[-1][:2] == (3, 2)
+    assert servo.core.calls[-1][:2] == (3, 1)  # from the frames of 1, all four cameras
+    assert servo.older_frame_answers == 1 and servo.late_answers == 0
+    assert len({c.ipoc for c in bus.corrections()}) == len(bus.corrections())  # one each
+
+
+def test_without_recent_complete_frames_a_late_cycle_goes_out_with_the_corners_that_came():
+    servo, bus = make_servo(budget_s=60.0)
+    late_frames_of_cycle_2(servo)
+    servo.last_frames = None  # nothing complete in hand (as after a lost camera)
+    feed_state(servo, state(3))
+    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3]
+    assert servo.core.calls[-1][:2] == (3, 2) and servo.late_answers == 1
     feed_corners(servo, 2, cameras=(4,))  # too late to count: stale
     assert servo.grouper.counters.stale == 1
-    assert len({c.ipoc for c in bus.corrections()}) == len(bus.corrections())  # one each
 
 
 def test_until_every_camera_was_heard_once_a_cycle_waits_briefly_for_frames():
