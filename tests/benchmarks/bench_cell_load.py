@@ -71,13 +71,14 @@ RUNS = {  # name: (adapter flags, servo flags, hog on, camera.frame_every); with
     "normal": (NO_LIMIT, (), False, 2),
     "every-frame": (NO_LIMIT, (), False, 1),
     "same-cycle": (NO_LIMIT, ("--answer", "same-cycle"), False, 1),
-    "rt50": (("--rt-priority", "50", *NO_LIMIT), (), False, 2),
+    "rt50": (("--rt-priority", "50", *NO_LIMIT), ("--rt-priority", "50"), False, 2),
     "hog": ((), (), True, 2),
-    "hog-rt50": (("--rt-priority", "50"), (), True, 2),
+    "hog-rt50": (("--rt-priority", "50"), ("--rt-priority", "50"), True, 2),
 }
 """``normal``: the cell as configured (a frame every 2nd cycle, the servo answering ahead);
 ``every-frame``: a frame every cycle; ``same-cycle``: a frame every cycle and each cycle
-answered from its own frames (the design before the pipelined answer, as a baseline)."""
+answered from its own frames (the design before the pipelined answer, as a baseline);
+``rt50``: the adapter's cycle thread and the servo's loop under SCHED_FIFO 50."""
 
 
 def config_with_frame_every(config: Path, frame_every: int, work: Path) -> Path:
@@ -457,7 +458,8 @@ whole cell under 1.2 cores; memory flat over a 10-minute run. Realtime cell on l
 `tests/data/cell-fast.toml`, disturbances on, model trained once in lockstep; a new car off by
 the paper's initial error, `servo`, 100 cycles to converge, then the window of N cycles holding
 at the target. `hog`: a busy loop pinned to one core (`os.sched_setaffinity`) for the whole
-window, killed by pid. `rt50`: the adapter with `--rt-priority 50` (SCHED_FIFO cycle thread).
+window, killed by pid. `rt50`: the adapter and the fusion-servo with `--rt-priority 50`
+(SCHED_FIFO for the adapter's cycle thread and the servo's loop).
 The bare Zenoh ping-pong (bench_bus's echo process, 64 B every 12 ms) runs in the same window.
 
 {summary}
