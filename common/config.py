@@ -93,7 +93,10 @@ class CameraConfig:
     exposed; ``window_px``: side of the tracker's search window; ``polarity``: "dark",
     "bright" or "any" (the opening relative to the roof, for the extractor); ``nice``: the
     workers' CPU niceness (0..19; frames have a cycle, the servo's and adapter's answers
-    have deadlines, so on a shared machine the cameras yield to them); ``frame_every``: with
+    have deadlines, so on a shared machine the cameras yield to them); ``sched_idle``: run
+    the workers under Linux SCHED_IDLE instead (they get the CPU only when no other task
+    wants it, and are preempted at once when one does; the nice value then does not apply);
+    ``frame_every``: with
     trigger "cycle", a frame at every N-th robot state (ipoc divisible by N; 2 = 41.7 frames
     per second on the 12 ms cycle, half the vision CPU); the servo reuses the newest frames
     on the cycles between, so every service of a cell must read the same value.
@@ -105,6 +108,7 @@ class CameraConfig:
     window_px: int = 320
     polarity: str = "any"
     nice: int = 10
+    sched_idle: bool = True
     frame_every: int = 2
 
     def __post_init__(self) -> None:
@@ -121,6 +125,8 @@ class CameraConfig:
         if isinstance(self.nice, bool) or not isinstance(self.nice, int) \
                 or not 0 <= self.nice <= 19:
             raise ConfigError(f"camera.nice = {self.nice!r}: must be an integer 0..19")
+        if not isinstance(self.sched_idle, bool):
+            raise ConfigError(f"camera.sched_idle = {self.sched_idle!r}: must be true or false")
         if isinstance(self.frame_every, bool) or not isinstance(self.frame_every, int) \
                 or not 1 <= self.frame_every <= 10:
             raise ConfigError(f"camera.frame_every = {self.frame_every!r}: must be an "

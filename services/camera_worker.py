@@ -7,8 +7,9 @@ corner with the OpenCV extractor (:class:`common.vision.tracker.CornerTracker`) 
 it with the IPOC of the robot state the frame was taken at. When it falls behind it skips to
 the newest robot state (counted, never queued up): a stale corner is worth nothing to a 12 ms
 loop. In lockstep (simulated time) it takes every state in order instead: the cell waits.
-The worker runs at a lower CPU priority (``camera.nice``): its frames have a whole cycle
-(the servo answers ahead), the adapter's and the servo's answers have deadlines.
+The worker runs at a lower CPU priority (``camera.sched_idle``, else ``camera.nice``): its
+frames have a whole cycle (the servo answers ahead), the adapter's and the servo's answers
+have deadlines.
 
 Bad input: only robot states that continue the adapter's stream are taken
 (:class:`common.fusion.StateFilter`, as in the fusion-servo: a replayed, stale, far-future or
@@ -141,6 +142,20 @@ class CornerPipeline:
         return float("nan"), float("nan"), False, float(result.quality), result.reason or "?"
 
 
+def lower_priority(nice: int, sched_idle: bool) -> None:
+    """Yield the CPU to the servo and the adapter: ``nice``, or Linux SCHED_IDLE (this
+    thread and the threads it starts later, such as Zenoh's). Never fails: where the
+    policy is missing a warning says so and the nice value stays."""
+    os.nice(nice)
+    if not sched_idle:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError) as exc:
+        log.warning("camera.sched_idle: SCHED_IDLE not available (%s); running at nice %d",
+                    exc, nice)
+
+
 def make_pipeline(cfg: CellConfig, camera: int, source_spec: str) -> CornerPipeline:
     """The worker's pipeline from the cell config and ``--source``."""
     if source_spec == "sim":
@@ -258,7 +273,7 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(args.log_level)
     cv2.setNumThreads(1)  # one frame at a time per worker; see services.cli.SINGLE_THREAD_ENV
     cfg = load_cell_config(args.config)
-    os.nice(cfg.camera.nice)  # lower priority than the servo and the adapter (module doc)
+    lower_priority(cfg.camera.nice, cfg.camera.sched_idle)  # before the bus: its threads too
     pipeline = make_pipeline(cfg, args.camera, args.source)
     trigger = args.trigger or cfg.camera.trigger
     fps = args.fps or cfg.camera.fps
