@@ -30,6 +30,7 @@ from common.closed_loop import (
     run_scenario,
     train,
 )
+from common.config import CameraConfig
 from common.control import ServoConfig
 from tests.benchmarks.report import markdown_table, write_section
 
@@ -131,7 +132,9 @@ def main() -> None:
 the lamp and sparks on (paper's plan: x, y, z over 20 mm in 1 mm steps, a, b, c over 5 deg in 0.5
 deg steps, 3 frames per pose: 288 samples), fit J with each estimator (automatic GM
 scale, see below), then servo with the KRC emulation's arm (1 cycle transport delay, 24 ms
-lag, 0.01 mm repeatability, 4 mm / 0.3 deg per-cycle limit) and sparks on. Converged = enters
+lag, 0.01 mm repeatability, 4 mm / 0.3 deg per-cycle limit) and sparks on, answering as the
+cell does (each cycle from the newest frames of a cycle before it, a frame every
+{CameraConfig.frame_every} cycles: `camera.frame_every`). Converged = enters
 and stays 50 cycles within 0.1 mm and 0.0002 rad of the true desired pose on every DOF;
 steady RMS over the last 100 (50 for the random trials) cycles. Targets: <= 15 cycles,
 RMS <= 0.05 mm and 0.0001 rad.
