@@ -35,6 +35,15 @@ from common.control import ServoConfig
 from tests.benchmarks.report import markdown_table, write_section
 
 ESTIMATORS = ("gm", "gm-paper", "ls")
+RANDOM_VARIANTS = {
+    **{est: {"estimator": est} for est in ESTIMATORS},
+    "gm, a frame every cycle": {"estimator": "gm", "frame_every": 1},
+    "gm, a frame every cycle, same-cycle answer (the paper's loop)":
+        {"estimator": "gm", "frame_every": 1, "ahead": False},
+}
+"""The random trials: the estimators as the cell runs (a frame every camera.frame_every
+cycles, answering ahead), then gm with a frame every cycle, and gm as the paper's loop (each
+cycle from its own frames), on the same trainings."""
 VOLUME_MM_RAD = np.array([10.0, 10.0, 10.0] + [math.radians(2.5)] * 3)
 
 
@@ -77,16 +86,16 @@ def min_cycles_bound(e0: np.ndarray, cfg: ServoConfig) -> int:
 
 def random_runs(trials: int, seed: int = 100) -> tuple[str, dict]:
     rng = np.random.default_rng(seed)
-    per = {est: [] for est in ESTIMATORS}
+    per = {name: [] for name in RANDOM_VARIANTS}
     bounds = []
     for trial in range(trials):
         e0 = rng.uniform(-VOLUME_MM_RAD, VOLUME_MM_RAD)
         bounds.append(min_cycles_bound(e0, ServoConfig()))
         training = train(seed=seed + trial)
-        for est in ESTIMATORS:
-            per[est].append(run_scenario(seed=seed + trial, training=training, estimator=est,
-                                         initial_error_mm_rad=e0, servo_cycles=150,
-                                         steady_cycles=50))
+        for name, variant in RANDOM_VARIANTS.items():
+            per[name].append(run_scenario(seed=seed + trial, training=training,
+                                          initial_error_mm_rad=e0, servo_cycles=150,
+                                          steady_cycles=50, **variant))
     rows = []
     bounds_arr = np.array(bounds)
     for est, results in per.items():
@@ -105,8 +114,9 @@ def random_runs(trials: int, seed: int = 100) -> tuple[str, dict]:
                      f"{worst_mm:.4f} mm / {worst_rad:.6f} rad"])
         print(rows[-1], flush=True)
     table = markdown_table(
-        ["estimator", "trials", "converged", "model rejected", "not converged / diverged",
-         "median cycles", "max cycles", "<= 15 cycles", "worst steady RMS (converged)"], rows)
+        ["estimator (and loop)", "trials", "converged", "model rejected",
+         "not converged / diverged", "median cycles", "max cycles", "<= 15 cycles",
+         "worst steady RMS (converged)"], rows)
     return table, {"bounds": bounds_arr}
 
 
