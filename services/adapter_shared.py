@@ -88,9 +88,20 @@ def add_controller_arguments(group: argparse._ArgumentGroup) -> None:
     group.add_argument("--spin-ms", type=float, default=1.0, metavar="MS",
                        help="realtime: busy-wait this long before each cycle start, for a "
                             "low jitter (default 1)")
+    add_rt_priority_argument(group, "the cycle thread")
+
+
+def add_rt_priority_argument(group: argparse._ActionsGroup, what: str) -> None:
+    """``--rt-priority P``: SCHED_FIFO for ``what`` (the thread with the deadline)."""
     group.add_argument("--rt-priority", type=int, default=0, metavar="P",
-                       help="realtime: run the cycle thread under SCHED_FIFO priority P "
-                            "(1-99; needs CAP_SYS_NICE; default 0 = normal scheduling)")
+                       help=f"realtime: run {what} under SCHED_FIFO priority P (1-99; needs "
+                            "CAP_SYS_NICE; default 0 = normal scheduling)")
+
+
+def check_rt_priority(priority: int) -> None:
+    """ConfigError unless ``--rt-priority`` is 0 (off) or 1..99."""
+    if not 0 <= priority <= 99:
+        raise ConfigError(f"--rt-priority {priority}: must be 0 (off) or 1..99")
 
 
 def add_wait_arguments(group: argparse._ArgumentGroup) -> None:
@@ -130,8 +141,7 @@ def check_controller_args(args: argparse.Namespace, cfg: KrcConfig) -> None:
         raise ConfigError(f"--lockstep-timeout {args.lockstep_timeout}: must be positive")
     if not 0 <= args.spin_ms < cfg.cycle_s * 1e3:
         raise ConfigError(f"--spin-ms {args.spin_ms}: must be 0 or more and less than the cycle")
-    if not 0 <= args.rt_priority <= 99:
-        raise ConfigError(f"--rt-priority {args.rt_priority}: must be 0 (off) or 1..99")
+    check_rt_priority(args.rt_priority)
 
 
 def krc_config_from_args(args: argparse.Namespace) -> KrcConfig:

@@ -78,7 +78,11 @@ from services._common import (
     install_signal_handlers,
     setup_logging,
 )
-from services.adapter_shared import set_realtime_priority
+from services.adapter_shared import (
+    add_rt_priority_argument,
+    check_rt_priority,
+    set_realtime_priority,
+)
 from services.bus import Bus
 from services.cellconfig import add_config_argument, load_cell_config
 from services.modelfile import load_model, save_model
@@ -108,10 +112,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="realtime: answer a cycle this long after its state at the "
                              "latest (ahead: from the newest frames that all came; default "
                              "2 ms; same-cycle: with the corners that came, default 6 ms)")
-    parser.add_argument("--rt-priority", type=int, default=0, metavar="P",
-                        help="run the servo loop under SCHED_FIFO priority P (1-99; needs "
-                             "CAP_SYS_NICE; default 0 = normal scheduling), as the "
-                             "robot-adapter's --rt-priority")
+    add_rt_priority_argument(parser, "the servo loop")
     parser.add_argument("--lockstep-wait-s", type=float, default=2.0,
                         help="lockstep: wait this long for a cycle's four corners")
     parser.add_argument("--silent-after", type=int, default=5, metavar="N",
@@ -465,8 +466,7 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(args.log_level)
     if args.silent_after < 1:
         raise UserError(f"--silent-after {args.silent_after}: must be at least 1 cycle")
-    if not 0 <= args.rt_priority <= 99:
-        raise UserError(f"--rt-priority {args.rt_priority}: must be 0 (off) or 1..99")
+    check_rt_priority(args.rt_priority)
     cfg = load_cell_config(args.config)
     model_path = model_path_for(cfg, args.model)
     try:
