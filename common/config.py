@@ -94,8 +94,9 @@ class CameraConfig:
     "bright" or "any" (the opening relative to the roof, for the extractor); ``nice``: the
     workers' CPU niceness (0..19; frames have a cycle, the servo's and adapter's answers
     have deadlines, so on a shared machine the cameras yield to them); ``sched_idle``: run
-    the workers under Linux SCHED_IDLE instead (they get the CPU only when no other task
-    wants it, and are preempted at once when one does; the nice value then does not apply);
+    the workers' frame loop under Linux SCHED_IDLE as well (it gets the CPU only when no other
+    task wants it and is preempted at once when one does; their Zenoh threads keep ``nice``,
+    an idle-class network runtime would starve and lose its links);
     ``frame_every``: with
     trigger "cycle", a frame at every N-th robot state (ipoc divisible by N; 2 = 41.7 frames
     per second on the 12 ms cycle, half the vision CPU); the servo reuses the newest frames

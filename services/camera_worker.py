@@ -142,18 +142,15 @@ class CornerPipeline:
         return float("nan"), float("nan"), False, float(result.quality), result.reason or "?"
 
 
-def lower_priority(nice: int, sched_idle: bool) -> None:
-    """Yield the CPU to the servo and the adapter: ``nice``, or Linux SCHED_IDLE (this
-    thread and the threads it starts later, such as Zenoh's). Never fails: where the
-    policy is missing a warning says so and the nice value stays."""
-    os.nice(nice)
-    if not sched_idle:
-        return
+def idle_priority_for_frames() -> None:
+    """SCHED_IDLE for the calling thread only (Linux): the frame loop, started after the bus
+    so that Zenoh's own threads keep normal scheduling. An idle-class Zenoh runtime starves on
+    a busy machine: it missed its lease and link re-establishment (a cut camera host never
+    reconnected in the multi-host test). Never fails: without the policy, a warning."""
     try:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     except (AttributeError, OSError) as exc:
-        log.warning("camera.sched_idle: SCHED_IDLE not available (%s); running at nice %d",
-                    exc, nice)
+        log.warning("camera.sched_idle: SCHED_IDLE not available (%s); nice only", exc)
 
 
 def make_pipeline(cfg: CellConfig, camera: int, source_spec: str) -> CornerPipeline:
@@ -273,7 +270,7 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(args.log_level)
     cv2.setNumThreads(1)  # one frame at a time per worker; see services.cli.SINGLE_THREAD_ENV
     cfg = load_cell_config(args.config)
-    lower_priority(cfg.camera.nice, cfg.camera.sched_idle)  # before the bus: its threads too
+    os.nice(cfg.camera.nice)  # before the bus: its threads inherit it
     pipeline = make_pipeline(cfg, args.camera, args.source)
     trigger = args.trigger or cfg.camera.trigger
     fps = args.fps or cfg.camera.fps
@@ -282,6 +279,8 @@ def run(args: argparse.Namespace) -> int:
         worker = CameraWorker(bus, pipeline, args.camera)
         log.info("camera %d: %s source, trigger %s%s", args.camera, args.source, trigger,
                  f" (every {cfg.camera.frame_every} cycles)" if trigger == "cycle" else "")
+        if cfg.camera.sched_idle:
+            idle_priority_for_frames()
         worker.run(stop, trigger, fps, cfg.camera.frame_every)
         log.info("camera %d: %d frames (%d failed), %d robot states skipped, %d refused",
                  args.camera, worker.frames, worker.failed_frames, worker.states.overwritten,
