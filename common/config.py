@@ -96,7 +96,8 @@ class CameraConfig:
     have deadlines, so on a shared machine the cameras yield to them); ``sched_idle``: run
     the workers' frame loop under Linux SCHED_IDLE as well (it gets the CPU only when no other
     task wants it and is preempted at once when one does; their Zenoh threads keep ``nice``,
-    an idle-class network runtime would starve and lose its links);
+    an idle-class network runtime would starve and lose its links; off by default: measured,
+    it cost the cameras about 10 % more CPU for no fewer late cycles);
     ``frame_every``: with
     trigger "cycle", a frame at every N-th robot state (ipoc divisible by N; 2 = 41.7 frames
     per second on the 12 ms cycle, half the vision CPU); the servo reuses the newest frames
@@ -109,7 +110,7 @@ class CameraConfig:
     window_px: int = 320
     polarity: str = "any"
     nice: int = 10
-    sched_idle: bool = True
+    sched_idle: bool = False
     frame_every: int = 2
 
     def __post_init__(self) -> None:
