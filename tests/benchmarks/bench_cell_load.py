@@ -461,6 +461,9 @@ at the target. `hog`: a busy loop pinned to one core (`os.sched_setaffinity`) fo
 window, killed by pid. `rt50`: the adapter and the fusion-servo with `--rt-priority 50`
 (SCHED_FIFO for the adapter's cycle thread and the servo's loop).
 The bare Zenoh ping-pong (bench_bus's echo process, 64 B every 12 ms) runs in the same window.
+Camera priority by revision (session 2): 8873dce, the camera processes under SCHED_IDLE;
+1a65bdf, only their frame loop under SCHED_IDLE; b00a809 on, nice 10 only (the default:
+`camera.nice`, `camera.sched_idle`).
 
 {summary}
 
