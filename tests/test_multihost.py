@@ -422,7 +422,10 @@ def test_a_camera_host_cut_off_holds_the_servo_and_it_recovers(cell):
     try:
         cut = d.call("wait_mode", mode="hold", timeout_s=30.0, wait_s=40.0)
         assert cut["ok"], f"the servo did not hold without cameras 3 and 4: {cut}"
-        held = d.call("wait_seconds", seconds=12.0, wait_s=60.0)  # beyond the 10 s lease
+        # well beyond the 10 s lease: the robot host closes its transport to the cut host
+        # (blocked pushes, 5 s) and must have dropped it before the link returns, or that
+        # host's reconnect is refused ("transport ... is closed"), seen in CI at 12 s
+        held = d.call("wait_seconds", seconds=20.0, wait_s=70.0)
     finally:
         cell.net.link("camera-pc-2", up=True)
     modes = d.call("modes", since=cut["ipoc"], until=held["ipoc"])["modes"]
