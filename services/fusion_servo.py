@@ -12,7 +12,8 @@ and every cycle is answered with one ``robot/correction``. Two ways to answer
   machine (they have a whole cycle). The price is one cycle more of feature latency, which
   the lag compensation takes into account (it uses the pose the frames were taken at).
   A correction not sent when state n arrives is sent at the latest ``--answer-budget-ms``
-  later, with the corners that came.
+  later: from the newest frames that all came (at most two frames older), else with the
+  corners that came.
 * ``same-cycle``: cycle n's correction from the frames of cycle n, sent when its four
   corners are in or ``--answer-budget-ms`` after state n (the paper's loop; it needs the
   cameras to finish within the cycle).

@@ -11,37 +11,14 @@ from common.fusion import CameraWatchdog, FusionCore
 from common.messages import CameraCorner, RobotCorrection, RobotState
 from common.pose import add_correction
 from services.fusion_servo import STARTUP_WAIT_S, FusionServo
+from tests.standin_bus import StandInBus
 
 POSE = (1500.0, 0.0, 1300.0, 0.0, 0.0, 180.0)
 
 
-class StandInBus:
-    """Just enough of :class:`services.bus.Bus`: what is put is kept, by message type."""
-
-    def __init__(self) -> None:
-        self.rejects: dict[str, int] = {}
-        self.sent: list = []
-
-    def key(self, suffix: str) -> str:
-        return f"ibvs/t/{suffix}"
-
-    def suffix(self, key: str) -> str:
-        return key.removeprefix("ibvs/t/")
-
-    def publisher(self, _msg_type: type, realtime: bool = False, **_kw: object) -> "StandInBus":
-        return self
-
-    def put(self, msg: object) -> None:
-        self.sent.append(msg)
-
-    def subscribe(self, *_args: object) -> None:
-        pass
-
-    def queryable(self, *_args: object) -> None:
-        pass
-
-    def corrections(self) -> list[RobotCorrection]:
-        return [m for m in self.sent if isinstance(m, RobotCorrection)]
+def corrections(bus: StandInBus) -> list[RobotCorrection]:
+    """The corrections the servo published, in order."""
+    return [m for m in bus.sent if isinstance(m, RobotCorrection)]
 
 
 class RecordingCore(FusionCore):
@@ -91,36 +68,36 @@ def feed_corners(servo: FusionServo, ipoc: int, cameras=(1, 2, 3, 4)) -> None:
 def test_ahead_answers_the_next_cycle_from_this_cycles_frames_before_its_state():
     servo, bus = make_servo()
     feed_state(servo, state(1))
-    assert bus.corrections() == []  # waits for the frames of cycle 1
+    assert corrections(bus) == []  # waits for the frames of cycle 1
     feed_corners(servo, 1)
     # the pipeline starts: cycle 1 from its own frames, cycle 2 at once from the same
-    assert [c.ipoc for c in bus.corrections()] == [1, 2]
+    assert [c.ipoc for c in corrections(bus)] == [1, 2]
     feed_state(servo, state(2, x_mm=0.5))
     feed_corners(servo, 2, cameras=(1, 2, 3))
-    assert [c.ipoc for c in bus.corrections()] == [1, 2]  # camera 4 of cycle 2 not in yet
+    assert [c.ipoc for c in corrections(bus)] == [1, 2]  # camera 4 of cycle 2 not in yet
     feed_corners(servo, 2, cameras=(4,))
-    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3]  # before state 3 exists
+    assert [c.ipoc for c in corrections(bus)] == [1, 2, 3]  # before state 3 exists
     ipoc, frames_ipoc, rist, rsol = servo.core.calls[-1]
     assert (ipoc, frames_ipoc) == (3, 2)
     assert rist[0] == POSE[0] + 0.5  # RIst when the frames were taken
-    sent_2 = np.array(bus.corrections()[1].rkorr)
+    sent_2 = np.array(corrections(bus)[1].rkorr)
     assert np.allclose(rsol, add_correction(np.array(state(2, 0.5).rsol), sent_2))
 
 
 def test_cycles_without_a_frame_reuse_the_newest_frames_at_once():
     servo, bus = make_servo(frame_every=2)
     feed_state(servo, state(1))  # no frame at odd ipocs: answered at once (no frames yet)
-    assert [c.ipoc for c in bus.corrections()] == [1]
+    assert [c.ipoc for c in corrections(bus)] == [1]
     feed_state(servo, state(2))
     feed_corners(servo, 2)
-    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3]
+    assert [c.ipoc for c in corrections(bus)] == [1, 2, 3]
     feed_state(servo, state(3))  # cycle 4 from the frames of 2, without waiting
-    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3, 4]
+    assert [c.ipoc for c in corrections(bus)] == [1, 2, 3, 4]
     assert servo.core.calls[-1][:2] == (4, 2)
     feed_state(servo, state(4))  # cycle 5 waits for the frames of 4
-    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3, 4]
+    assert [c.ipoc for c in corrections(bus)] == [1, 2, 3, 4]
     feed_corners(servo, 4)
-    assert [c.ipoc for c in bus.corrections()][-1] == 5 and servo.core.calls[-1][:2] == (5, 4)
+    assert [c.ipoc for c in corrections(bus)][-1] == 5 and servo.core.calls[-1][:2] == (5, 4)
 
 
 def late_frames_of_cycle_2(servo: FusionServo) -> None:
@@ -135,12 +112,12 @@ def late_frames_of_cycle_2(servo: FusionServo) -> None:
 def test_a_cycle_whose_frames_are_late_is_answered_from_the_newest_complete_frames():
     servo, bus = make_servo(budget_s=60.0)
     late_frames_of_cycle_2(servo)
-    assert [c.ipoc for c in bus.corrections()] == [1, 2]  # cycle 3's state is not here yet
+    assert [c.ipoc for c in corrections(bus)] == [1, 2]  # cycle 3's state is not here yet
     feed_state(servo, state(3))  # now it is, and the budget (0 s) is used up: sent
-    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3]
+    assert [c.ipoc for c in corrections(bus)] == [1, 2, 3]
     assert servo.core.calls[-1][:2] == (3, 1)  # from the frames of 1, all four cameras
     assert servo.older_frame_answers == 1 and servo.late_answers == 0
-    assert len({c.ipoc for c in bus.corrections()}) == len(bus.corrections())  # one each
+    assert len({c.ipoc for c in corrections(bus)}) == len(corrections(bus))  # one each
 
 
 def test_without_recent_complete_frames_a_late_cycle_goes_out_with_the_corners_that_came():
@@ -148,7 +125,7 @@ def test_without_recent_complete_frames_a_late_cycle_goes_out_with_the_corners_t
     late_frames_of_cycle_2(servo)
     servo.last_frames = None  # nothing complete in hand (as after a lost camera)
     feed_state(servo, state(3))
-    assert [c.ipoc for c in bus.corrections()] == [1, 2, 3]
+    assert [c.ipoc for c in corrections(bus)] == [1, 2, 3]
     assert servo.core.calls[-1][:2] == (3, 2) and servo.late_answers == 1
     feed_corners(servo, 2, cameras=(4,))  # too late to count: stale
     assert servo.grouper.counters.stale == 1
@@ -160,6 +137,6 @@ def test_until_every_camera_was_heard_once_a_cycle_waits_briefly_for_frames():
     feed_state(servo, state(1, mode="lockstep"))  # the cameras may have missed it
     assert servo.cycle.deadline - time.monotonic() <= STARTUP_WAIT_S  # not lockstep's 2 s
     feed_corners(servo, 1, cameras=(1, 2, 3, 4))
-    assert servo.frames_flowing and [c.ipoc for c in bus.corrections()] == [1, 2]
+    assert servo.frames_flowing and [c.ipoc for c in corrections(bus)] == [1, 2]
     feed_state(servo, state(2, mode="lockstep"))
     assert servo.cycle.deadline - time.monotonic() > 1.0  # now the full lockstep wait

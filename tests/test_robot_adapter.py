@@ -27,6 +27,7 @@ from services.adapter_shared import CorrectionStream
 from services.bus import Bus, BusConfig
 from services.cellrun import stop_process_group
 from services.robot_adapter import Adapter, BusSide
+from tests.standin_bus import StandInBus
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[1]
@@ -254,29 +255,6 @@ def test_status_command_reports_counters_and_timing(adapter):
 
 
 # -- the correction inbox, in process (a stand-in bus: no session, no clock) -------------------
-
-class StandInBus:
-    """Just enough of :class:`services.bus.Bus` for a BusSide: states sent are kept."""
-
-    def __init__(self) -> None:
-        self.rejects: dict[str, int] = {}
-        self.sent: list[RobotState] = []
-
-    def key(self, suffix: str) -> str:
-        return f"ibvs/t/{suffix}"
-
-    def publisher(self, _msg_type: type, realtime: bool = False) -> StandInBus:
-        return self
-
-    def put(self, msg: RobotState) -> None:
-        self.sent.append(msg)
-
-    def subscribe(self, *_args: object) -> None:
-        pass
-
-    def queryable(self, *_args: object) -> None:
-        pass
-
 
 def correction(ipoc: int, seq: int, x_mm: float) -> RobotCorrection:
     """A correction of ``x_mm`` in X as publisher ``seq`` of some publisher sent it."""

@@ -4,6 +4,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from services import cli
 from tests.vision_fixture import corner_image
@@ -62,9 +63,6 @@ def test_lens_flags_reach_the_extractor_and_exclude_each_other(tmp_path, capsys)
     lensed, straight = found[("--lens-k", "-0.5")], found[("--straight",)]
     assert not lensed["valid"] or (abs(lensed["x"] - straight["x"])
                                    + abs(lensed["y"] - straight["y"]) > 0.02)
-    try:
+    with pytest.raises(SystemExit) as refused:  # argparse: the two exclude each other
         cli.main(["corners", good, "--straight", "--lens-k", "-0.01"])
-    except SystemExit as exc:
-        assert exc.code == 2
-    else:
-        raise AssertionError("--straight with --lens-k was accepted")
+    assert refused.value.code == 2
