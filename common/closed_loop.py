@@ -289,8 +289,8 @@ def _fit(trainer: Trainer, estimator: str,
 
 def _servo(loop: _Loop, servo: ServoController, car_pose: np.ndarray,
            cycles: int) -> tuple[np.ndarray, list, str]:
-    def decide(state, f, _frames_ipoc):
-        out = servo.step(state.ipoc, f, state.rist_mm_deg, state.rsol_mm_deg)
+    def decide(state, f, frames_ipoc):
+        out = servo.step(state.ipoc, f, state.rist_mm_deg, state.rsol_mm_deg, frames_ipoc)
         return out.rkorr_mm_deg, out
 
     errors, outs = [], []

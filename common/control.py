@@ -32,12 +32,22 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from common.arm_plan import ArmModel, PlanLimits, plan_step
 from common.configmap import check_keys
 from common.errors import ConfigError
-from common.pose import mm_deg_to_mm_rad, mm_rad_to_mm_deg, pose_difference_mm_rad
+from common.pose import (
+    add_correction,
+    mm_deg_to_mm_rad,
+    mm_rad_to_mm_deg,
+    pose_difference_mm_rad,
+)
 
 N_FEATURES = 8
 N_DOFS = 6
+PLAN_DEADBAND = 0.5
+"""With ``lag_plan``, arm errors within this fraction of the converged band cost nothing."""
+COMMAND_HISTORY_CYCLES = 16
+"""Commanded poses kept for the plan (it needs those since the frames' cycle minus d)."""
 
 
 class LinearModel(Protocol):
@@ -71,6 +81,14 @@ class ServoConfig:
       converged; ``converged_cycles`` of them in a row set ``ServoOutput.converged``.
     * ``lag_compensation``: act on ``dx_est + (RSol - RIst)`` (True) or on ``dx_est`` alone,
       the paper's plain loop (False; for comparison: a lagging arm then overshoots).
+    * ``lag_plan``: the proportional step from the arm-model rollout of
+      :mod:`common.arm_plan` (True: the commanded pose leads the lagging arm, which then
+      arrives sooner; near the target it is exactly ``-kp e``), or ``-kp e`` (False).
+      Only with ``lag_compensation`` (it predicts the arm from the corrections in flight).
+    * ``arm_lag_tau_cycles`` / ``arm_delay_cycles``: the arm model the plan assumes: a
+      first-order lag of this time constant (cycles) after this transport delay (>= 1
+      cycle). The KRC-1's figures (KRC_INTERFACE.md; the emulator's defaults: 24 ms = 2
+      cycles, 1 cycle); measure a real arm from a recording of RSol and RIst.
     """
 
     kp: tuple[float, ...] = (1.0,) * N_DOFS
@@ -91,6 +109,9 @@ class ServoConfig:
     converged_rad: float = 0.0002
     converged_cycles: int = 50
     lag_compensation: bool = True
+    lag_plan: bool = True
+    arm_lag_tau_cycles: float = 2.0
+    arm_delay_cycles: int = 1
 
     def __post_init__(self) -> None:
         for name in ("kp", "ki", "kd"):
@@ -102,9 +123,10 @@ class ServoConfig:
             if (arr < 0).any():
                 raise ConfigError(f"servo.{name} = {gains!r}: gains must be >= 0")
             object.__setattr__(self, name, tuple(float(g) for g in arr))
-        if not isinstance(self.lag_compensation, bool):
-            raise ConfigError(f"servo.lag_compensation = {self.lag_compensation!r}: must be "
-                              "true or false")
+        for name in ("lag_compensation", "lag_plan"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"servo.{name} = {getattr(self, name)!r}: must be true or "
+                                  "false")
         for name, rule in _SCALAR_RULES.items():
             _check_scalar(name, getattr(self, name), rule)
         if any(not 0.0 < k < 2.0 for k in self.kp):
@@ -152,6 +174,7 @@ _SCALAR_RULES: dict[str, tuple[str, bool, float]] = {
     "min_weight": ("float", True, 0.0), "integral_limit_mm": ("float", False, 0.0),
     "integral_limit_rad": ("float", False, 0.0), "converged_mm": ("float", True, 0.0),
     "converged_rad": ("float", True, 0.0), "converged_cycles": ("int", False, 1),
+    "arm_lag_tau_cycles": ("float", False, 0.0), "arm_delay_cycles": ("int", False, 1),
 }
 
 
@@ -357,18 +380,29 @@ class ServoController:
         self._gated_holds = 0
         self._converged_run = 0
         self._last_ipoc: int | None = None
+        self._commanded: dict[int, np.ndarray] = {}  # ipoc -> RSol after its step, mm/deg
 
     def step(self, ipoc: int, features_px: np.ndarray, rist_mm_deg: np.ndarray,
-             rsol_mm_deg: np.ndarray) -> ServoOutput:
+             rsol_mm_deg: np.ndarray, frames_ipoc: int | None = None) -> ServoOutput:
         """One cycle: features (8,) px with NaN where missing, RIst and RSol (6,) mm/deg.
 
+        The features are of the frames taken at cycle ``frames_ipoc`` (default ``ipoc``),
+        RIst of that cycle; RSol is the commanded pose of cycle ``ipoc`` before this step.
         ``e_pred = J+ (f - f_d) + (RSol - RIst)`` (mm, rad) on the rows in use, then
-        ``u = -(kp e + ki sum e + kd de)``, clamped per axis, returned in mm and deg.
+        ``u = -(kp e + ki sum e + kd de)`` (with ``lag_plan`` the ``kp`` term is the
+        rollout's step, :mod:`common.arm_plan`), clamped per axis, in mm and deg.
         """
         f = _as_vector(features_px, N_FEATURES, "features_px", "x1, y1, ..., x4, y4 in px")
         rist = _as_vector(rist_mm_deg, N_DOFS, "rist_mm_deg", "X, Y, Z, A, B, C")
         rsol = _as_vector(rsol_mm_deg, N_DOFS, "rsol_mm_deg", "X, Y, Z, A, B, C")
         self._check_ipoc(int(ipoc))
+        out = self._step(int(ipoc), f, rist, rsol,
+                         int(ipoc) if frames_ipoc is None else min(int(frames_ipoc), int(ipoc)))
+        self._remember_command(out.ipoc, rsol, out.rkorr_mm_deg)
+        return out
+
+    def _step(self, ipoc: int, f: np.ndarray, rist: np.ndarray, rsol: np.ndarray,
+              frames_ipoc: int) -> ServoOutput:
         self.counters.cycles += 1
         valid = np.isfinite(f) & np.isfinite(self._f_d)
         residual = float(np.linalg.norm(f[valid] - self._f_d[valid])) if valid.any() else np.nan
@@ -387,9 +421,12 @@ class ServoController:
             return self._hold(ipoc, residual, used, int(rejected.sum()), reason)
         self._gated_holds = 0
         e_pred = dx + pose_difference_mm_rad(rsol, rist) if self.config.lag_compensation else dx
-        u_mm_rad = self._pid(e_pred)
+        step = self._proportional(ipoc, frames_ipoc, dx, rist, rsol, e_pred)
+        u_mm_rad = self._pid(e_pred, step)
         rkorr = clamp_step_mm_deg(u_mm_rad, self.config.max_step_mm_rad)
-        clamped = bool(np.any(np.abs(mm_deg_to_mm_rad(rkorr) - u_mm_rad) > 1e-12))
+        limit = self.config.max_step_mm_rad
+        clamped = bool(np.any(np.abs(mm_deg_to_mm_rad(rkorr) - u_mm_rad) > 1e-12)
+                       or np.any(np.abs(step) >= limit * (1.0 - 1e-9)))  # the plan at it
         self.counters.clamped += int(clamped)
         return ServoOutput(int(ipoc), rkorr, "servo", residual, dx, e_pred, used,
                            int(rejected.sum()), "", clamped, self._count_converged(e_pred))
@@ -449,15 +486,51 @@ class ServoController:
                     f"number is {cond:.3g} > cond_limit {self.config.cond_limit:g}")
         return ""
 
-    def _pid(self, e_mm_rad: np.ndarray) -> np.ndarray:
-        """``u = -(kp e + ki I + kd (e - e_prev))``, I the sum of e bounded for anti-windup."""
+    def _pid(self, e_mm_rad: np.ndarray, proportional_mm_rad: np.ndarray) -> np.ndarray:
+        """``u = P - (ki I + kd (e - e_prev))``, I the sum of e bounded for anti-windup and
+        P the proportional step (:meth:`_proportional`)."""
         cfg = self.config
         limit = np.array([cfg.integral_limit_mm] * 3 + [cfg.integral_limit_rad] * 3)
         self._integral = np.clip(self._integral + e_mm_rad, -limit, limit)
         de = np.zeros(N_DOFS) if self._e_prev is None else e_mm_rad - self._e_prev
         self._e_prev = e_mm_rad.copy()
-        kp, ki, kd = (np.asarray(g) for g in (cfg.kp, cfg.ki, cfg.kd))
-        return -(kp * e_mm_rad + ki * self._integral + kd * de)
+        ki, kd = (np.asarray(g) for g in (cfg.ki, cfg.kd))
+        return proportional_mm_rad - (ki * self._integral + kd * de)
+
+    def _proportional(self, ipoc: int, frames_ipoc: int, dx: np.ndarray, rist: np.ndarray,
+                      rsol: np.ndarray, e_pred: np.ndarray) -> np.ndarray:
+        """``-kp e_pred``, or with ``lag_plan`` the rollout's step from the arm's error at
+        the frames' cycle m (``dx``) and the commanded pose errors of cycles m - d .. n - 1
+        (``s_j = dx + (RSol_j - RIst_m)``; RSol of cycle n - 1 is ``e_pred``'s)."""
+        cfg = self.config
+        kp = np.asarray(cfg.kp)
+        if not (cfg.lag_plan and cfg.lag_compensation):
+            return -kp * e_pred
+        first = frames_ipoc - cfg.arm_delay_cycles
+        past = [dx + pose_difference_mm_rad(self._commanded_at(j, rsol), rist)
+                for j in range(first, ipoc - 1)] + [e_pred]
+        limits = PlanLimits(self.config.max_step_mm_rad, cfg.converged_mm_rad,
+                            PLAN_DEADBAND * cfg.converged_mm_rad, kp)
+        model = ArmModel.from_tau(cfg.arm_lag_tau_cycles, cfg.arm_delay_cycles)
+        return plan_step(dx, np.array(past), model, limits)
+
+    def _commanded_at(self, ipoc: int, default_mm_deg: np.ndarray) -> np.ndarray:
+        """RSol after cycle ``ipoc``'s step (mm/deg): as remembered, else the newest one
+        before it, else the oldest remembered, else ``default_mm_deg``."""
+        known = [j for j in self._commanded if j <= ipoc]
+        if known:
+            return self._commanded[max(known)]
+        return self._commanded[min(self._commanded)] if self._commanded else default_mm_deg
+
+    def _remember_command(self, ipoc: int, rsol_mm_deg: np.ndarray,
+                          rkorr_mm_deg: np.ndarray) -> None:
+        """Keep RSol of cycle ``ipoc`` before (as of ``ipoc - 1``) and after its step."""
+        if not np.isfinite(rsol_mm_deg).all():
+            return
+        self._commanded[ipoc - 1] = rsol_mm_deg.copy()
+        self._commanded[ipoc] = add_correction(rsol_mm_deg, rkorr_mm_deg)
+        for old in [j for j in self._commanded if j < ipoc - COMMAND_HISTORY_CYCLES]:
+            del self._commanded[old]
 
     def _count_converged(self, e_pred: np.ndarray) -> bool:
         inside = bool(np.all(np.abs(e_pred) <= self.config.converged_mm_rad))

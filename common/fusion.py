@@ -135,7 +135,8 @@ class FusionCore:
             return self._train(ipoc, features_px, rist_mm_deg, rsol_mm_deg,
                                ipoc if frames_ipoc is None else frames_ipoc)
         if self.mode == "servo":
-            return self._servo(ipoc, features_px, rist_mm_deg, rsol_mm_deg)
+            return self._servo(ipoc, features_px, rist_mm_deg, rsol_mm_deg,
+                               ipoc if frames_ipoc is None else frames_ipoc)
         return CycleOutput(ipoc, np.zeros(6), self.mode, _residual(features_px, self.model))
 
     def _clock_went_back(self, ipoc: int) -> CycleOutput:
@@ -165,10 +166,10 @@ class FusionCore:
                            f"{action.phase}: {action.message}", tuple(action.samples),
                            action.progress, training_finished=action.done)
 
-    def _servo(self, ipoc: int, f: np.ndarray, rist: np.ndarray, rsol: np.ndarray
-               ) -> CycleOutput:
+    def _servo(self, ipoc: int, f: np.ndarray, rist: np.ndarray, rsol: np.ndarray,
+               frames_ipoc: int) -> CycleOutput:
         assert self._controller is not None
-        out = self._controller.step(ipoc, f, rist, rsol)
+        out = self._controller.step(ipoc, f, rist, rsol, frames_ipoc)
         self.counters.rejected_features += out.rejected_features
         self.counters.clamped += int(out.clamped)
         if out.mode == "hold":

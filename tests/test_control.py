@@ -107,9 +107,10 @@ def test_bad_inputs_raise_value_errors_that_say_what_to_fix():
 # -- the law on a known plant ------------------------------------------------------------------
 
 def test_p_gain_gives_geometric_decay_on_an_instant_plant():
-    """No delay, no lag, no noise: e_{k+1} = (1 - kp) e_k exactly, on every DOF."""
+    """No delay, no lag, no noise: e_{k+1} = (1 - kp) e_k exactly, on every DOF (the plain
+    proportional step: ``lag_plan`` would lead an arm it assumes to lag)."""
     J = _jacobian()
-    cfg = ServoConfig(kp=(0.5,) * 6, max_step_mm=100.0, max_step_deg=10.0)
+    cfg = ServoConfig(kp=(0.5,) * 6, max_step_mm=100.0, max_step_deg=10.0, lag_plan=False)
     krc = KrcConfig(transport_delay_cycles=0, lag_tau_s=0.0, noise_mm=0.0, noise_deg=0.0,
                     max_step_mm=100.0, max_step_deg=10.0)
     run = _run(ServoController(_model(J), cfg), J, 8, krc=krc)
@@ -119,7 +120,8 @@ def test_p_gain_gives_geometric_decay_on_an_instant_plant():
 
 def test_integral_term_adds_the_sum_of_errors():
     J = _jacobian()
-    cfg = ServoConfig(kp=(0.5,) * 6, ki=(0.1,) * 6, max_step_mm=100.0, max_step_deg=10.0)
+    cfg = ServoConfig(kp=(0.5,) * 6, ki=(0.1,) * 6, max_step_mm=100.0, max_step_deg=10.0,
+                      lag_plan=False)
     servo = ServoController(_model(J), cfg)
     dx = np.array([1.0, 0, 0, 0, 0, 0])
     f = servo._f_d + J @ dx

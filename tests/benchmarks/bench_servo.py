@@ -32,6 +32,7 @@ from common.closed_loop import (
 )
 from common.config import CameraConfig
 from common.control import ServoConfig
+from common.krc import KrcConfig
 from tests.benchmarks.report import markdown_table, write_section
 
 ESTIMATORS = ("gm", "gm-paper", "ls")
@@ -40,6 +41,13 @@ RANDOM_VARIANTS = {
     "gm, a frame every cycle": {"estimator": "gm", "frame_every": 1},
     "gm, a frame every cycle, same-cycle answer (the paper's loop)":
         {"estimator": "gm", "frame_every": 1, "ahead": False},
+    "gm without the lag plan (servo.lag_plan = false: session 2's law)":
+        {"estimator": "gm", "servo_config": ServoConfig(lag_plan=False)},
+    "gm, the arm's lag twice what the plan assumes (48 ms)":
+        {"estimator": "gm", "krc_config": KrcConfig(lag_tau_s=0.048)},
+    "gm without the lag plan, the arm's lag 48 ms":
+        {"estimator": "gm", "krc_config": KrcConfig(lag_tau_s=0.048),
+         "servo_config": ServoConfig(lag_plan=False)},
 }
 """The random trials: the estimators as the cell runs (a frame every camera.frame_every
 cycles, answering ahead), then gm with a frame every cycle, and gm as the paper's loop (each
