@@ -92,10 +92,11 @@ def add_controller_arguments(group: argparse._ArgumentGroup) -> None:
 
 
 def add_rt_priority_argument(group: argparse._ActionsGroup, what: str) -> None:
-    """``--rt-priority P``: SCHED_FIFO for ``what`` (the thread with the deadline)."""
+    """``--rt-priority P``: SCHED_FIFO for ``what`` and the process's Zenoh threads."""
     group.add_argument("--rt-priority", type=int, default=0, metavar="P",
-                       help=f"realtime: run {what} under SCHED_FIFO priority P (1-99; needs "
-                            "CAP_SYS_NICE; default 0 = normal scheduling)")
+                       help=f"realtime: run {what} and this process's Zenoh threads under "
+                            "SCHED_FIFO priority P (1-99; needs CAP_SYS_NICE; default 0 = "
+                            "normal scheduling)")
 
 
 def check_rt_priority(priority: int) -> None:
@@ -466,17 +467,30 @@ def wait_for_services(bus: Bus, args: argparse.Namespace, stop: threading.Event,
 
 
 def set_realtime_priority(priority: int) -> None:
-    """SCHED_FIFO for the calling thread only (Zenoh's threads keep normal scheduling).
+    """SCHED_FIFO ``priority`` for every thread of this process, Zenoh's too (call it after
+    the bus is open; threads started later inherit it from the thread that starts them).
 
-    The loop sleeps most of each cycle, so it takes little CPU; the kernel's RT throttling
-    still bounds it. Without the permission the adapter runs on with a warning.
+    The deadline path of a cycle crosses Zenoh's receive and transmit threads as much as the
+    loop thread: with the loop thread alone under SCHED_FIFO the cell was no less late
+    (docs/BENCHMARKS.md, cell-load ``rt50``); with every thread it was. The threads sleep
+    most of each cycle, and the kernel's RT throttling still bounds them. Without the
+    permission the service runs on with a warning.
     """
     if priority == 0:
         return
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        for tid in _thread_ids():
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
     except (PermissionError, OSError) as exc:
         log.warning("cannot use SCHED_FIFO priority %d (%s): normal scheduling", priority, exc)
+
+
+def _thread_ids() -> list[int]:
+    """This process's thread ids (Linux ``/proc/self/task``; the caller alone elsewhere)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
 
 
 def sleep_until(clock: Callable[[], float], target_s: float, spin_s: float) -> None:

@@ -109,6 +109,8 @@ class Watch:
 
     truth: dict[int, np.ndarray] = field(default_factory=dict)
     modes: dict[int, str] = field(default_factory=dict)
+    hold_reasons: dict[str, int] = field(default_factory=dict)
+    """Hold cycles per reason (the status detail with its numbers replaced by N)."""
     states: dict[int, RobotState] = field(default_factory=dict)
     last_state: RobotState | None = None
     last_status: ServoStatus | None = None
@@ -126,6 +128,9 @@ class Watch:
     def _on_status(self, m: ServoStatus, _k: str) -> None:
         with self._cv:
             self.modes[m.ipoc] = m.mode
+            if m.mode == "hold":
+                reason = re.sub(r"\d+(\.\d+)?", "N", m.detail)
+                self.hold_reasons[reason] = self.hold_reasons.get(reason, 0) + 1
             self.last_status = m
             self._cv.notify_all()
 
@@ -271,12 +276,15 @@ class CellRun:
     def servo(self, initial_error_mm_rad: list[float], cycles: int,
               from_robot: bool = False) -> int:
         """A new car off by the initial error (of the nominal tool pose, or with
-        ``from_robot`` of the robot's pose now), then servo ``cycles`` cycles; the start IPOC.
+        ``from_robot`` of the robot's pose now), then, as a new sensor-guided motion (the
+        robot's ``enable``: its late count starts from 0, as at a KRL program's next RSI_ON),
+        servo ``cycles`` cycles; the start IPOC.
         """
         self.ask("servo", "hold")
         self.ask("sim", "new-car", initial_error=list(map(float, initial_error_mm_rad)),
                  from_robot=from_robot)
         self.watch.wait_cycles(25, 60.0)  # the camera workers pick up the new scene
+        self.ask("robot", "enable")  # a new sensor-guided motion: Delay counts from 0
         self.ask("servo", "servo")
         start = self.watch.ipoc
         self.watch.wait_cycles(cycles + 2, max(60.0, cycles * 0.5))

@@ -94,7 +94,7 @@ def summarize(watch: Watch, start_ipoc: int, cycles: int) -> dict:
 
 
 def _print_summary(s: dict, result: TrainResult, state: RobotState | None,
-                   record: Path) -> None:
+                   record: Path, training_late: int) -> None:
     outliers = "?"
     if result.model_json:
         outliers = str(int(np.sum(json.loads(result.model_json).get("n_rejected", [[0]]))))
@@ -106,8 +106,8 @@ def _print_summary(s: dict, result: TrainResult, state: RobotState | None,
         f"{d} {v:.4f} mm" if i < 3 else f"{d} {v:.6f} rad" for i, (d, v) in
         enumerate(zip(DOFS, s["steady_rms"], strict=True))))
     print(f"training outliers  : {outliers} samples down-weighted by the robust fit")
-    print(f"late cycles        : {state.delay if state else '?'} "
-          f"(robot {state.status if state else '?'})")
+    print(f"late cycles        : {state.delay if state else '?'} while servoing "
+          f"({training_late} in training; robot {state.status if state else '?'})")
     print(f"model              : {result.model_path or 'none'}")
     print(f"recording          : {record}")
 
@@ -151,6 +151,7 @@ def run_once(spec: CellSpec, args: argparse.Namespace) -> int:
               f"{result.message}", flush=True)
         if not result.ok:
             return 1
+        training_late = cell.watch.last_state.delay if cell.watch.last_state else 0
         print(f"servoing from the initial error {list(args.initial_error)} (mm, rad) for "
               f"{args.cycles} cycles ...", flush=True)
         start = cell.servo(args.initial_error, args.cycles)
@@ -158,7 +159,7 @@ def run_once(spec: CellSpec, args: argparse.Namespace) -> int:
         end_state = cell.watch.last_state  # before the shutdown's final "stopped" state
     print(f"cell stopped (service logs: {cell.log_dir})", flush=True)
     summary = summarize(cell.watch, start, args.cycles)
-    _print_summary(summary, result, end_state, spec.record)
+    _print_summary(summary, result, end_state, spec.record, training_late)
     return 0 if summary["cycles_to_converge"] is not None else 1
 
 

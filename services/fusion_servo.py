@@ -330,11 +330,13 @@ class FusionServo:
         the newest frames) is opened. It is still being waited for: it is due
         ``--answer-budget-ms`` from now, and n+1 opens after it. Neither (the first state,
         after lost states, a restarted adapter, or a cycle before whose frames did not
-        all come): n is answered from its own frames (or the newest), as ``same-cycle``
-        would, and when they all came the pipeline starts again (:meth:`_answer`). At
-        start-up the cameras may miss the first states; in lockstep a group that never
-        completes would cost ``--lockstep-wait-s`` every cycle, and answering without
-        frames would let the robot run ahead of the cameras."""
+        all come): in realtime n is answered at once and the pipeline goes on
+        (:meth:`_restart_from_newest`); in lockstep n is answered from its own frames (or
+        the newest), as ``same-cycle`` would, and when they all came the pipeline starts
+        again (:meth:`_answer`). At start-up the cameras may miss the first states; in
+        lockstep a group that never completes would cost ``--lockstep-wait-s`` every
+        cycle, and answering without frames would let the robot run ahead of the
+        cameras."""
         self._maybe_answer()  # one that is due goes out before a newer state is looked at
         now, cycle = time.monotonic(), self.cycle
         if cycle is not None and cycle.ipoc == state.ipoc:
@@ -345,9 +347,34 @@ class FusionServo:
             self.dropped_answers += 1
         if self.last_sent is not None and self.last_sent[0] == state.ipoc:
             self._open_after(state)
-        else:
+        elif not self._restart_from_newest(state):
             self.cycle = self._cycle_for(state.ipoc, state, now + self._wait_s(state))
             self.following = None
+
+    def _restart_from_newest(self, state: RobotState) -> bool:
+        """Ahead, state n came with nothing sent for n (the first state, or a late or lost
+        cycle broke the pipeline): answer n at once and open n+1 (from the frames of n, in
+        flight, or the newest in hand). n is answered from the newest frames if they are at
+        most two frames old (all came; in realtime also a partial group), else, in realtime,
+        with no frames (the core holds for a cycle). Realtime never waits for n's own
+        frames: that restarted the pipeline only when four cameras beat the 2 ms answer
+        budget, which a busy machine almost never lets them, and with the servo under
+        SCHED_FIFO it held cycle after cycle (docs/BENCHMARKS.md, cell load). Lockstep waits
+        for them (they come: simulated time) unless complete newest frames are in hand.
+        True if answered here."""
+        last = self.last_frames
+        recent = last is not None and state.ipoc - last[0].ipoc <= 2 * self.frame_every
+        realtime = state.mode != "lockstep"
+        if last is not None and recent and (last[1].complete or realtime):
+            frames, group = last
+            self.older_frame_answers += 1
+        elif realtime:
+            frames, group = state, NO_FRAMES
+        else:
+            return False
+        self._answer_cycle(_Cycle(state.ipoc, state, frames, time.monotonic(), group), group)
+        self._open_after(state)
+        return True
 
     def _open_after(self, state: RobotState) -> None:
         """Ahead: the next correction to send is for the cycle after ``state``'s."""

@@ -67,11 +67,11 @@ def feed_corners(servo: FusionServo, ipoc: int, cameras=(1, 2, 3, 4)) -> None:
 
 def test_ahead_answers_the_next_cycle_from_this_cycles_frames_before_its_state():
     servo, bus = make_servo()
-    feed_state(servo, state(1))
-    assert corrections(bus) == []  # waits for the frames of cycle 1
-    feed_corners(servo, 1)
-    # the pipeline starts: cycle 1 from its own frames, cycle 2 at once from the same
+    feed_state(servo, state(1))  # realtime start: cycle 1 at once, without frames (a hold)
+    assert [c.ipoc for c in corrections(bus)] == [1]
+    feed_corners(servo, 1)  # the pipeline runs: cycle 2 from the frames of 1
     assert [c.ipoc for c in corrections(bus)] == [1, 2]
+    assert servo.core.calls[-1][:2] == (2, 1)
     feed_state(servo, state(2, x_mm=0.5))
     feed_corners(servo, 2, cameras=(1, 2, 3))
     assert [c.ipoc for c in corrections(bus)] == [1, 2]  # camera 4 of cycle 2 not in yet
@@ -86,8 +86,8 @@ def test_ahead_answers_the_next_cycle_from_this_cycles_frames_before_its_state()
 
 def test_cycles_without_a_frame_reuse_the_newest_frames_at_once():
     servo, bus = make_servo(frame_every=2)
-    feed_state(servo, state(1))  # no frame at odd ipocs: answered at once (no frames yet)
-    assert [c.ipoc for c in corrections(bus)] == [1]
+    feed_state(servo, state(1))  # no frame at odd ipocs: 1 and 2 at once (no frames yet)
+    assert [c.ipoc for c in corrections(bus)] == [1, 2]
     feed_state(servo, state(2))
     feed_corners(servo, 2)
     assert [c.ipoc for c in corrections(bus)] == [1, 2, 3]
@@ -140,3 +140,22 @@ def test_until_every_camera_was_heard_once_a_cycle_waits_briefly_for_frames():
     assert servo.frames_flowing and [c.ipoc for c in corrections(bus)] == [1, 2]
     feed_state(servo, state(2, mode="lockstep"))
     assert servo.cycle.deadline - time.monotonic() > 1.0  # now the full lockstep wait
+
+
+def test_a_broken_pipeline_restarts_at_once_in_realtime():
+    """State n (a frame cycle) with nothing sent for n: n goes out at once from the newest
+    frames, and n+1 waits for the frames of n. n's own frames are never waited for: in
+    realtime they come after the answer budget, and the servo held cycle after cycle."""
+    servo, bus = make_servo(frame_every=2)
+    for ipoc in (1, 2):
+        feed_state(servo, state(ipoc))
+    feed_corners(servo, 2)
+    feed_state(servo, state(3))
+    assert [c.ipoc for c in corrections(bus)] == [1, 2, 3, 4]
+    servo.cycle, servo.last_sent = None, None  # as if cycle 4's answer had not gone out
+    feed_state(servo, state(4))
+    assert [c.ipoc for c in corrections(bus)] == [1, 2, 3, 4, 4]  # at once, not at budget
+    assert servo.core.calls[-1][:2] == (4, 2) and servo.older_frame_answers == 1
+    assert servo.cycle is not None and (servo.cycle.ipoc, servo.cycle.frames.ipoc) == (5, 4)
+    feed_corners(servo, 4)
+    assert servo.core.calls[-1][:2] == (5, 4)

@@ -180,6 +180,18 @@ def test_enable_after_a_stop_resets_delay_and_keeps_the_pose():
     assert krc.state().rsol_mm_deg[0] == pytest.approx(stopped.rsol_mm_deg[0] + 1.0)
 
 
+def test_enable_while_running_starts_a_new_delay_count():
+    """A new sensor-guided motion (the next RSI_ON) counts late cycles from zero again."""
+    krc = make(max_late=5)
+    run_cycle(krc, x_step(0.1))
+    run_cycle(krc)
+    run_cycle(krc)
+    assert krc.state().delay == 2 and krc.state().status == "running"
+    krc.enable()
+    state = krc.state()
+    assert state.delay == 0 and state.status == "running" and state.counters.late_total == 2
+
+
 def test_explicit_stop_keeps_the_first_reason():
     krc = make()
     krc.stop("shutdown: SIGTERM")

@@ -158,13 +158,13 @@ class KrcController:
     # -- commands ---------------------------------------------------------------------------
 
     def enable(self) -> None:
-        """Re-enable RSI after a stop: status running, Delay reset to 0, the pose kept.
+        """Re-enable RSI after a stop, or start a new sensor-guided motion while running (as
+        a KRL program's next RSI_ON does): status running, Delay reset to 0, the pose kept.
 
         Sensor-guided motion starts again with the next correction (or :meth:`start_motion`).
         """
-        if self._status == STOPPED:
-            self._status, self._stop_reason, self._active = RUNNING, "", False
-            self._counters.late = self._counters.consecutive_late = 0
+        self._status, self._stop_reason, self._active = RUNNING, "", False
+        self._counters.late = self._counters.consecutive_late = 0
 
     def start_motion(self) -> None:
         """Enter sensor-guided motion now (RSI_MOVECORR): missing corrections count as late."""

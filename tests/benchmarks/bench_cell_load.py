@@ -365,7 +365,8 @@ def _robot_outcome(cell: CellRun, first: int, last: int) -> dict:
     return {"status": state.status if state else "?", "stop_reason": state.stop_reason
             if state else "", "modes": modes, "worst_mm": float(worst[:3].max()),
             "worst_mrad": float(worst[3:].max() * 1e3), "final_mm": float(np.abs(final[:3]).max()),
-            "final_mrad": float(np.abs(final[3:]).max() * 1e3)}
+            "final_mrad": float(np.abs(final[3:]).max() * 1e3),
+            "hold_reasons": dict(sorted(watch.hold_reasons.items(), key=lambda kv: -kv[1])[:5])}
 
 
 # -- report -----------------------------------------------------------------------------------

@@ -160,18 +160,20 @@ def answer_time(cycles: int) -> dict:
             "packet_bytes": len(format_rob(RobPacket(1, POSE, POSE, 0, AXES, AXES)))}
 
 
-def whole_cell(cycles: int) -> dict:
-    """Part 2: the whole cell in realtime, adapter <-> UDP <-> krc-emulator."""
+def whole_cell(cycles: int, rt_priority: int = 0) -> dict:
+    """Part 2: the whole cell in realtime, adapter <-> UDP <-> krc-emulator; with
+    ``rt_priority`` the adapter, the fusion-servo and the emulator under SCHED_FIFO."""
     rsi = f"127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
+    rt = ("--rt-priority", str(rt_priority)) if rt_priority else ()
     spec = CellSpec(lockstep=False, seed=1,
                     extra_args={"robot-adapter": ("--backend", "rsi-udp", "--rsi-listen",
-                                                  rsi)})
+                                                  rsi, *rt), "fusion-servo": rt})
     with CellRun(spec) as cell:
         log_path = cell.work / "krc-emulator.log"
         with open(log_path, "wb") as log:
             emu = subprocess.Popen(
                 [sys.executable, "-m", "services.cli", "krc-emulator", "--rsi-connect", rsi,
-                 "--mode", "realtime",
+                 "--mode", "realtime", *rt,
                  *(["--config", str(spec.config)] if spec.config else [])],
                 cwd=ROOT, start_new_session=True, stdout=log, stderr=subprocess.STDOUT)
             try:
@@ -193,7 +195,7 @@ def whole_cell(cycles: int) -> dict:
             "status": status, "elapsed_s": elapsed_s,
             "skipped": int(skipped.group(1)) if skipped else None,
             "emulator_counters": counters.group(1) if counters else "(not logged)",
-            "load": load}
+            "load": load, "rt_priority": rt_priority}
 
 
 def report(part1: dict, part2: dict, uptime_before: str) -> str:
@@ -238,6 +240,11 @@ def report(part1: dict, part2: dict, uptime_before: str) -> str:
         f"{part1['missing']}. Target p99 <= 1 ms inside the "
         f"adapter: **{'met' if p99_ok else 'missed'}**.",
         "### 2. Whole cell in realtime over UDP (robot-adapter rsi-udp <-> krc-emulator)",
+        ("The adapter, the fusion-servo and the emulator with `--rt-priority "
+         f"{part2['rt_priority']}` (SCHED_FIFO for every thread of each; "
+         f"`--rt-priority {part2['rt_priority']}` of this script)." if part2["rt_priority"]
+         else "Normal scheduling (`--rt-priority P` of this script puts the adapter, the "
+              "servo and the emulator under SCHED_FIFO P)."),
         markdown_table(["what", "value"], cell_rows),
         f"Target 0 late answers in {cycles} cycles: **{'met' if met else 'missed'}** "
         f"(late on this run: {late_adapter} zero answers from the adapter, {late_controller} "
@@ -249,16 +256,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cycles-answer", type=int, default=3000)
     parser.add_argument("--cycles-cell", type=int, default=10000)
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                        help="part 2 with the adapter, the servo and the emulator under "
+                             "SCHED_FIFO P (--rt-priority of each; 0 = normal scheduling)")
     args = parser.parse_args()
     uptime_before = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     part1 = answer_time(args.cycles_answer)
     print("part 1:", part1["status"].get("answer_us"), "carried", part1["carried"], flush=True)
-    part2 = whole_cell(args.cycles_cell)
+    part2 = whole_cell(args.cycles_cell, args.rt_priority)
     print("part 2:", part2["status"].get("counters"), part2["last"], flush=True)
     body = report(part1, part2, uptime_before)
     print(body)
+    rt = f" --rt-priority {args.rt_priority}" if args.rt_priority else ""
     write_section("rsi", "RSI XML over UDP (robot-adapter rsi-udp backend)", body,
-                  command="python -m tests.benchmarks.bench_rsi")
+                  command="python -m tests.benchmarks.bench_rsi" + rt)
 
 
 if __name__ == "__main__":
