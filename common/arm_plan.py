@@ -23,9 +23,9 @@ the step with the least cost
 wins. Errors inside the dead band cost nothing, so near the target every candidate ties and
 the base policy's own step is taken (a tiny pull towards it breaks the tie): at steady state
 the planner is the plain controller and adds no noise. A DOF whose error and commands so far
-are all inside the dead band is not planned at all: under the base policy |s| only shrinks,
-and each p_k is a weighted mean of p_m and those s, so the base step costs 0 (and the
-servo's CPU at steady state stays what it was). A rollout is never worse than its
+are all inside the converged band is not planned at all (the base step): under the base
+policy |s| only shrinks and each p_k is a weighted mean of p_m and those s, so the arm stays
+in the band without a plan, and the servo's CPU at steady state stays what it was. A rollout is never worse than its
 base policy on the model; a wrong model only changes how the lead is shaped, the feedback of
 the next cycles corrects the rest. Pure: no I/O, arrays in, arrays out.
 """
@@ -91,8 +91,8 @@ def plan_step(p_frames: np.ndarray, s_past: np.ndarray, model: ArmModel,
         raise ValueError(f"plan_step: p_frames (6,) and s_past (K>=1, 6) expected, got "
                          f"{p0.shape} and {past.shape}")
     u_base = base_step(past[-1], limits)
-    active = (np.abs(p0) > limits.deadband) | np.any(np.abs(past) > limits.deadband, axis=0)
-    if not active.any():  # every p_k is a mix of p0 and |s| <= its past: all cost 0
+    active = (np.abs(p0) > limits.tolerance) | np.any(np.abs(past) > limits.tolerance, axis=0)
+    if not active.any():  # every p_k stays within the band (a mix of p0 and |s| <= its past)
         return u_base
     grid = np.linspace(-1.0, 1.0, GRID_STEPS)[:, None] * limits.max_step
     candidates = np.vstack([grid, u_base[None, :]])

@@ -170,7 +170,6 @@ class FusionServo:
         self.bus, self.core, self.model_path = bus, core, model_path
         self.ahead, self.frame_every = answer == "ahead", frame_every
         self.last_frames: tuple[RobotState, GroupedFeatures] | None = None
-        self.pending_frames: RobotState | None = None  # ahead: late frames still awaited
         self.following: RobotState | None = None  # ahead: the state after self.cycle's
         self.last_sent: tuple[int, np.ndarray] | None = None  # (ipoc, rkorr mm/deg)
         self.dropped_answers = 0
@@ -303,14 +302,9 @@ class FusionServo:
 
     def _cycle_for(self, ipoc: int, state: RobotState, deadline: float) -> _Cycle:
         """Cycle ``ipoc`` from ``state``: from its frames when the cameras take one at
-        ``state`` (every ``frame_every``-th ipoc), else from frames that came late for the
-        cycle before (:attr:`pending_frames`: they are newer than any in hand and usually
-        come well before this cycle is due), else from the newest frames in hand."""
+        ``state`` (every ``frame_every``-th ipoc), else from the newest frames in hand."""
         if state.ipoc % self.frame_every == 0:
-            self.pending_frames = None
             return _Cycle(ipoc, state, state, deadline)
-        if self.pending_frames is not None:
-            return _Cycle(ipoc, state, self.pending_frames, deadline)
         frames, group = self.last_frames or (state, NO_FRAMES)
         return _Cycle(ipoc, state, frames, deadline, group)
 
@@ -326,7 +320,6 @@ class FusionServo:
         if not self.ahead or last is None or not last[1].complete \
                 or cycle.frames.ipoc - last[0].ipoc > 2 * self.frame_every:
             return False
-        self.pending_frames = cycle.frames
         cycle.frames, cycle.group = last
         self.watchdog.close()
         self.older_frame_answers += 1
@@ -408,7 +401,10 @@ class FusionServo:
         assert cycle is not None
         group = cycle.group
         if group is None:
-            group = self._frames_group(cycle.frames)
+            group = self.grouper.take(cycle.frames.ipoc)
+            self.watchdog.close()
+            self.arrived = {i: c for i, c in self.arrived.items() if i > cycle.frames.ipoc}
+            self.last_frames = (cycle.frames, group)
         self._answer_cycle(cycle, group)
         if not self.ahead:
             return
@@ -418,22 +414,6 @@ class FusionServo:
                                group)
         elif cycle.ipoc == s.ipoc + 1 and self.following is not None:
             self._open_after(self.following)
-
-    def _frames_group(self, frames: RobotState) -> GroupedFeatures:
-        """The corners of the frames of ``frames.ipoc`` for a cycle due now. All in: taken
-        (they become the newest frames in hand). Ahead with some missing: the corners so far
-        (:meth:`CornerGrouper.peek`), the group left open, and the next cycle waits for the
-        rest (:attr:`pending_frames`) rather than reuse older frames. Same-cycle: taken."""
-        if self.ahead and not self._frames_in(frames.ipoc):
-            self.pending_frames = frames
-            return self.grouper.peek(frames.ipoc)
-        group = self.grouper.take(frames.ipoc)
-        self.watchdog.close()
-        self.arrived = {i: c for i, c in self.arrived.items() if i > frames.ipoc}
-        self.last_frames = (frames, group)
-        if self.pending_frames is not None and self.pending_frames.ipoc <= frames.ipoc:
-            self.pending_frames = None
-        return group
 
     def _answer_cycle(self, cycle: _Cycle, group: GroupedFeatures) -> None:
         """Send the correction of ``cycle.ipoc`` from ``group`` (the frames of

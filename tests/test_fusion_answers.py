@@ -127,27 +127,8 @@ def test_without_recent_complete_frames_a_late_cycle_goes_out_with_the_corners_t
     feed_state(servo, state(3))
     assert [c.ipoc for c in corrections(bus)] == [1, 2, 3]
     assert servo.core.calls[-1][:2] == (3, 2) and servo.late_answers == 1
-    feed_corners(servo, 2, cameras=(4,))  # late, but the group was left open: not stale
-    assert servo.grouper.counters.stale == 0 and servo.grouper.is_complete(2)
-
-
-def test_the_cycle_after_a_late_one_waits_for_its_frames_instead_of_reusing_older_ones():
-    """A frame every 2nd cycle: cycle 3 (frames of 2) went out from the frames of 1 because
-    camera 4 was late; cycle 4, which reuses the newest frames, waits for the frames of 2 and
-    goes out from them as soon as camera 4's corner comes (before its state)."""
-    servo, bus = make_servo(frame_every=2, budget_s=60.0)
-    for ipoc in (1, 2):
-        feed_state(servo, state(ipoc))
-    feed_corners(servo, 2)
-    feed_state(servo, state(3))
-    feed_state(servo, state(4))
-    feed_corners(servo, 4, cameras=(1, 2, 3))  # camera 4 of cycle 4 is late
-    servo.budget_s = 0.0
-    feed_state(servo, state(5))  # cycle 5 due: from the frames of 2
-    assert servo.core.calls[-1][:2] == (5, 2) and servo.older_frame_answers == 1
-    assert corrections(bus)[-1].ipoc == 5  # cycle 6 waits for the rest of the frames of 4
-    feed_corners(servo, 4, cameras=(4,))
-    assert corrections(bus)[-1].ipoc == 6 and servo.core.calls[-1][:2] == (6, 4)
+    feed_corners(servo, 2, cameras=(4,))  # too late to count: stale
+    assert servo.grouper.counters.stale == 1
 
 
 def test_until_every_camera_was_heard_once_a_cycle_waits_briefly_for_frames():
