@@ -25,9 +25,10 @@ the base policy's own step is taken (a tiny pull towards it breaks the tie): at 
 the planner is the plain controller and adds no noise. A DOF whose error and commands so far
 are all inside the converged band is not planned at all (the base step): under the base
 policy |s| only shrinks and each p_k is a weighted mean of p_m and those s, so the arm stays
-in the band without a plan, and the servo's CPU at steady state stays what it was. A rollout is never worse than its
-base policy on the model; a wrong model only changes how the lead is shaped, the feedback of
-the next cycles corrects the rest. Pure: no I/O, arrays in, arrays out.
+in the band without a plan, and the servo's CPU at steady state stays what it was. A
+rollout is never worse than its base policy on the model; a wrong model only changes how the
+lead is shaped, the feedback of the next cycles corrects the rest. Pure: no I/O, arrays in,
+arrays out.
 """
 
 from __future__ import annotations

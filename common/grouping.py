@@ -144,6 +144,16 @@ class CornerGrouper:
             del self._slots[older]
             self.counters.evicted += 1
         self._last_taken = ipoc if self._last_taken is None else max(self._last_taken, ipoc)
-        missing = {cam: slot.reasons.get(cam, MISSING) for cam in range(1, N_CAMERAS + 1)
-                   if slot.reasons.get(cam, MISSING) != ""}
-        return GroupedFeatures(ipoc=int(ipoc), features_px=slot.xy_px.copy(), missing=missing)
+        return _features(ipoc, slot)
+
+    def peek(self, ipoc: int) -> GroupedFeatures:
+        """The features of ``ipoc`` so far, as :meth:`take` would give them, leaving it
+        pending: the corners still to come can complete it."""
+        return _features(ipoc, self._slots.get(ipoc) or _Slot())
+
+
+def _features(ipoc: int, slot: _Slot) -> GroupedFeatures:
+    """A slot's features, NaN and a reason for the cameras absent from it."""
+    missing = {cam: slot.reasons.get(cam, MISSING) for cam in range(1, N_CAMERAS + 1)
+               if slot.reasons.get(cam, MISSING) != ""}
+    return GroupedFeatures(ipoc=int(ipoc), features_px=slot.xy_px.copy(), missing=missing)

@@ -170,6 +170,7 @@ class FusionServo:
         self.bus, self.core, self.model_path = bus, core, model_path
         self.ahead, self.frame_every = answer == "ahead", frame_every
         self.last_frames: tuple[RobotState, GroupedFeatures] | None = None
+        self.late_frames: RobotState | None = None  # ahead: frames answered without, open
         self.following: RobotState | None = None  # ahead: the state after self.cycle's
         self.last_sent: tuple[int, np.ndarray] | None = None  # (ipoc, rkorr mm/deg)
         self.dropped_answers = 0
@@ -276,6 +277,18 @@ class FusionServo:
         if self.grouper.add(corner.camera, corner.ipoc, corner.x, corner.y, corner.valid,
                             corner.reason):
             self.arrived.setdefault(corner.ipoc, set()).add(corner.camera)
+            self._late_frames_complete()
+
+    def _late_frames_complete(self) -> None:
+        """Frames a cycle was answered without (:attr:`late_frames`) have all come: they
+        become the newest frames in hand, for the cycles that reuse them and for the next
+        late cycle's fallback (nobody waits for them: waiting cost more late cycles)."""
+        late = self.late_frames
+        if late is None or not self._frames_in(late.ipoc):
+            return
+        if self.last_frames is None or self.last_frames[0].ipoc < late.ipoc:
+            self._take_frames(late)
+        self.late_frames = None
 
     @property
     def frames_flowing(self) -> bool:
@@ -320,6 +333,7 @@ class FusionServo:
         if not self.ahead or last is None or not last[1].complete \
                 or cycle.frames.ipoc - last[0].ipoc > 2 * self.frame_every:
             return False
+        self.late_frames = cycle.frames
         cycle.frames, cycle.group = last
         self.watchdog.close()
         self.older_frame_answers += 1
@@ -401,10 +415,7 @@ class FusionServo:
         assert cycle is not None
         group = cycle.group
         if group is None:
-            group = self.grouper.take(cycle.frames.ipoc)
-            self.watchdog.close()
-            self.arrived = {i: c for i, c in self.arrived.items() if i > cycle.frames.ipoc}
-            self.last_frames = (cycle.frames, group)
+            group = self._frames_group(cycle.frames)
         self._answer_cycle(cycle, group)
         if not self.ahead:
             return
@@ -414,6 +425,24 @@ class FusionServo:
                                group)
         elif cycle.ipoc == s.ipoc + 1 and self.following is not None:
             self._open_after(self.following)
+
+    def _frames_group(self, frames: RobotState) -> GroupedFeatures:
+        """The corners of the frames of ``frames.ipoc`` for a cycle due now: taken when all
+        came or answering same-cycle; ahead with some missing, the corners so far
+        (:meth:`CornerGrouper.peek`), and the group stays open for the rest
+        (:meth:`_late_frames_complete`)."""
+        self.watchdog.close()  # the cycle is answered: who was silent counts now
+        if self.ahead and not self._frames_in(frames.ipoc):
+            self.late_frames = frames
+            return self.grouper.peek(frames.ipoc)
+        return self._take_frames(frames)
+
+    def _take_frames(self, frames: RobotState) -> GroupedFeatures:
+        """Close the group of ``frames.ipoc``: it becomes the newest frames in hand."""
+        group = self.grouper.take(frames.ipoc)
+        self.arrived = {i: c for i, c in self.arrived.items() if i > frames.ipoc}
+        self.last_frames = (frames, group)
+        return group
 
     def _answer_cycle(self, cycle: _Cycle, group: GroupedFeatures) -> None:
         """Send the correction of ``cycle.ipoc`` from ``group`` (the frames of

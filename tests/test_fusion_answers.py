@@ -127,8 +127,30 @@ def test_without_recent_complete_frames_a_late_cycle_goes_out_with_the_corners_t
     feed_state(servo, state(3))
     assert [c.ipoc for c in corrections(bus)] == [1, 2, 3]
     assert servo.core.calls[-1][:2] == (3, 2) and servo.late_answers == 1
-    feed_corners(servo, 2, cameras=(4,))  # too late to count: stale
-    assert servo.grouper.counters.stale == 1
+    feed_corners(servo, 2, cameras=(4,))  # late, but its group was left open: complete now
+    assert servo.grouper.counters.stale == 0
+    assert servo.last_frames is not None and servo.last_frames[0].ipoc == 2
+    assert servo.last_frames[1].complete  # the newest frames in hand, for later cycles
+
+
+def test_late_frames_that_complete_are_the_next_late_cycles_fallback():
+    """A frame every 2nd cycle, the cameras always a little late: cycle 3 goes out from the
+    frames of 1 (2's are late), 2's complete after; when 4's are late too, cycle 5 goes out
+    from the frames of 2, not 1 (nobody waited for them: cycle 4 went out at once)."""
+    servo, _bus = make_servo(frame_every=2, budget_s=0.0)
+    feed_state(servo, state(1))
+    feed_state(servo, state(2))
+    feed_corners(servo, 2)
+    feed_state(servo, state(3))  # cycle 4 at once from the frames of 2
+    feed_state(servo, state(4))
+    feed_corners(servo, 4, cameras=(1, 2, 3))
+    feed_state(servo, state(5))  # cycle 5: frames of 4 late, from those of 2
+    assert servo.core.calls[-2][:2] == (5, 2) and servo.core.calls[-1][:2] == (6, 2)
+    feed_corners(servo, 4, cameras=(4,))  # they complete: the newest in hand
+    feed_state(servo, state(6))
+    feed_corners(servo, 6, cameras=(1, 2))
+    feed_state(servo, state(7))
+    assert servo.core.calls[-2][:2] == (7, 4) and servo.older_frame_answers == 2
 
 
 def test_until_every_camera_was_heard_once_a_cycle_waits_briefly_for_frames():
