@@ -69,6 +69,9 @@ class CellSpec:
     """Started in this order and stopped in the reverse one: the recorder first and last, so it
     sees every publisher's first and last messages."""
     extra_args: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    rt_priority: int = 0
+    """Realtime: the adapter and the fusion-servo under SCHED_FIFO this priority (``--rt-priority``;
+    0 = normal scheduling; without the permission they warn and run on)."""
 
     def argv(self, name: str, work: Path) -> list[str]:
         """The ``ibvs`` arguments of one service."""
@@ -89,7 +92,10 @@ class CellSpec:
             args = ["camera-worker", "--camera", name.split("-")[1]]
         else:
             raise ValueError(f"unknown service {name!r}")
-        return args + list(self.extra_args.get(name, ()))
+        rt = ["--rt-priority", str(self.rt_priority)] if (
+            self.rt_priority and not self.lockstep
+            and name in ("robot-adapter", "fusion-servo")) else []
+        return args + rt + list(self.extra_args.get(name, ()))
 
 
 def host_file_text(spec: CellSpec, port: int, cell: str, work: Path) -> str:

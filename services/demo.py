@@ -55,6 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "deploy/cell.toml spells out)")
     parser.add_argument("--no-disturb", action="store_true",
                         help="switch the lamp, sparks and reflections off")
+    parser.add_argument("--rt-priority", type=int, default=DEMO_RT_PRIORITY, metavar="P",
+                        help="realtime: the robot-adapter and the fusion-servo under "
+                             f"SCHED_FIFO P (default {DEMO_RT_PRIORITY}; needs root or "
+                             "CAP_SYS_NICE, else they warn and run normally; 0 = off)")
     parser.add_argument("--no-fallback", action="store_true",
                         help="realtime: if this machine cannot keep the 12 ms cycle (the robot "
                              "stops after too many late corrections), fail instead of running "
@@ -62,6 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 VOLUME_MM_RAD = np.array([10.0, 10.0, 10.0, 0.0436, 0.0436, 0.0436])
+DEMO_RT_PRIORITY = 50
+"""Realtime demo: the adapter and the servo under SCHED_FIFO 50 (docs/BENCHMARKS.md, cell load:
+on the 2-core test machine 6 late cycles in 10,000 against about 1,000 without)."""
 """The trained volume with the default training plan: +-10 mm, +-2.5 deg."""
 
 
@@ -124,6 +131,8 @@ def check_args(args: argparse.Namespace) -> None:
                         "is only trained there")
     if args.cycles < 60:
         raise UserError("--cycles must be >= 60 (convergence is judged over 50 cycles)")
+    if not 0 <= args.rt_priority <= 99:
+        raise UserError(f"--rt-priority {args.rt_priority}: must be 0 (off) or 1..99")
 
 
 def _record_path(args: argparse.Namespace) -> Path:
@@ -173,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         load_cell_config(config)  # a bad file stops here with one line, before any process
     spec = CellSpec(lockstep=args.lockstep, seed=args.seed, estimator=args.estimator,
                     config=config, record=record, model=record.with_suffix(".model.json"),
-                    disturb=not args.no_disturb)
+                    disturb=not args.no_disturb, rt_priority=args.rt_priority)
     signal.signal(signal.SIGTERM, _raise_interrupt)  # so the cell is stopped on the way out
     try:
         return run_once(spec, args)

@@ -101,6 +101,49 @@ while time.monotonic() < end:
 """
 
 
+STALL_PROBE = """
+import json, os, signal, sys, time
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
+    fifo = True
+except OSError:
+    fifo = False
+late_us, stop = [], []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+target = time.monotonic()
+while not stop:
+    target += 0.001
+    time.sleep(max(0.0, target - time.monotonic()))
+    late_us.append((time.monotonic() - target) * 1e6)
+    target = max(target, time.monotonic())
+print(json.dumps({"fifo": fifo, "n": len(late_us), "over_2ms": sum(v > 2000 for v in late_us),
+                  "over_5ms": sum(v > 5000 for v in late_us),
+                  "over_10ms": sum(v > 10000 for v in late_us),
+                  "max_us": max(late_us, default=0.0)}))
+"""
+"""cyclictest in miniature: a SCHED_FIFO 60 thread (above every service) that sleeps 1 ms at a
+time and records how late it wakes. What it sees is the machine's own stalls (the virtual
+CPU not running): no priority inside the guest can get a cycle through those."""
+
+
+def start_stall_probe() -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", STALL_PROBE], stdout=subprocess.PIPE,
+                            text=True, start_new_session=True)
+
+
+def end_stall_probe(proc: subprocess.Popen) -> dict:
+    """SIGTERM the probe; its figures (empty if it died)."""
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGTERM)
+    try:
+        out, _ = proc.communicate(timeout=10)
+        return json.loads(out.strip().splitlines()[-1])
+    except (subprocess.TimeoutExpired, ValueError, IndexError):
+        proc.kill()
+        proc.wait(timeout=10)
+        return {}
+
+
 # -- side-by-side probes ----------------------------------------------------------------------
 
 
@@ -307,6 +350,7 @@ def measure(name: str, model: Path, config: Path, cycles: int, hog_core: int,
             meter = ProcessMeter(pids)
             status0, first = adapter_status(cell), cell.watch.ipoc + 1
             pinger.reset()
+            stall = start_stall_probe()
             meter.begin()
             if hog:
                 hog_proc = start_hog(cycles * CYCLE_S + 30, hog_core)
@@ -314,6 +358,7 @@ def measure(name: str, model: Path, config: Path, cycles: int, hog_core: int,
             if hog_proc is not None:
                 end_hog(hog_proc)
             usage, status1, last = meter.end(), adapter_status(cell), cell.watch.ipoc
+            stalls = end_stall_probe(stall)
             robot = _robot_outcome(cell, first, last)
             restarted = {n: p for n, p in cell.pids().items() if pids.get(n) != p}
     finally:
@@ -333,7 +378,7 @@ def measure(name: str, model: Path, config: Path, cycles: int, hog_core: int,
             "state_to_corr_pub_us": _pct(pub_us), "state_to_corr_probe_us": _pct(rec_us),
             "unanswered": unanswered, "bare_oneway_us": _pct(np.array(pinger.oneway_us)),
             "bare_rtt_us": _pct(np.array(pinger.rtt_us)), "usage": usage, "robot": robot,
-            "restarted": restarted, "frames": probe.frames(first, last),
+            "restarted": restarted, "frames": probe.frames(first, last), "stalls": stalls,
             "wall_s": meter.wall_s,
             "start_status": status0.get("status", "?") + (
                 f" ({status0['stop_reason']})" if status0.get("stop_reason") else "")}
@@ -413,6 +458,7 @@ def report(results: list[dict], commands: list[str]) -> str:
                            ", ".join(r["restarted"]) or "none"])
     frame_rows = [[_label(r)] + [_per_frame(r, f"camera-{c}") for c in range(1, 5)]
                   for r in results if r.get("frames")]
+    stall_rows = [_stall_row(r) for r in results if r.get("stalls")]
     names = _services(results[-1]) if results else []
     mem_rows = [[_label(r)] + [_rss(r["usage"].get(n)) for n in names] for r in results]
     return BODY.format(
@@ -426,10 +472,21 @@ def report(results: list[dict], commands: list[str]) -> str:
         cpu=markdown_table(["run", *names, "cell total"], cpu_rows),
         memory=markdown_table(["run", *names], mem_rows),
         frames=markdown_table(["run", *(f"camera-{c}" for c in range(1, 5))], frame_rows),
+        stalls=markdown_table(["run", "probe under SCHED_FIFO 60", "1 ms sleeps",
+                               "woke > 2 ms late", "> 5 ms", "> 10 ms", "worst ms",
+                               "servo holds: the most common reason"], stall_rows),
         robot=markdown_table(["run", "robot at the start", "robot at the end",
                               "servo modes in the window",
                               "worst error mm / mrad", "final error mm / mrad",
                               "services restarted"], robot_rows))
+
+
+def _stall_row(r: dict) -> list[object]:
+    st, reasons = r["stalls"], r["robot"].get("hold_reasons", {})
+    top = max(reasons.items(), key=lambda kv: kv[1], default=("-", 0))
+    return [_label(r), "yes" if st.get("fifo") else "no (no permission)", st.get("n", 0),
+            st.get("over_2ms", 0), st.get("over_5ms", 0), st.get("over_10ms", 0),
+            f"{st.get('max_us', 0.0) / 1e3:.1f}", f"{top[1]}: {top[0][:90]}"]
 
 
 def _per_frame(r: dict, camera: str) -> str:
@@ -460,7 +517,8 @@ whole cell under 1.2 cores; memory flat over a 10-minute run. Realtime cell on l
 the paper's initial error, `servo`, 100 cycles to converge, then the window of N cycles holding
 at the target. `hog`: a busy loop pinned to one core (`os.sched_setaffinity`) for the whole
 window, killed by pid. `rt50`: the adapter and the fusion-servo with `--rt-priority 50`
-(SCHED_FIFO for the adapter's cycle thread and the servo's loop).
+(before 65ae58d SCHED_FIFO for the adapter's cycle thread and the servo's loop only; from
+65ae58d for every thread of both processes, Zenoh's too).
 The bare Zenoh ping-pong (bench_bus's echo process, 64 B every 12 ms) runs in the same window.
 Camera priority by revision (session 2): 8873dce, the camera processes under SCHED_IDLE;
 1a65bdf, only their frame loop under SCHED_IDLE; b00a809 on, nice 10 only (the default:
@@ -506,6 +564,12 @@ RSS in MiB, start of the window -> end (the highest sample; every 10 s, every 30
 What the robot did in the window (true pose error from `sim/truth`):
 
 {robot}
+
+The machine's own stalls in the same window (`STALL_PROBE`: a SCHED_FIFO 60 process, above
+every service, sleeping 1 ms at a time; a wake-up late by more than the 10 ms deadline is a
+stall no priority in this virtual machine can get a cycle through), and why the servo held:
+
+{stalls}
 """
 
 
