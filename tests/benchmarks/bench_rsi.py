@@ -198,7 +198,7 @@ def whole_cell(cycles: int, rt_priority: int = 0) -> dict:
             "load": load, "rt_priority": rt_priority}
 
 
-def report(part1: dict, part2: dict, uptime_before: str) -> str:
+def report(part1: dict, parts2: list[dict], uptime_before: str) -> str:
     s = part1["status"]
     inside = s.get("answer_us", {})
     rows = [["adapter: packet in -> answer out (inside the adapter, last 8192)",
@@ -207,6 +207,20 @@ def report(part1: dict, part2: dict, uptime_before: str) -> str:
             ["peer: <Rob> sent -> <Sen> received (round trip)", *stats_us(part1["rtt_us"])]]
     n = len(part1["rtt_us"]) + part1["missing"]
     p99_ok = inside.get("p99", float("inf")) <= 1000.0
+    return "\n\n".join([
+        f"Load before the run: `{uptime_before}` (2 cores shared with other work).",
+        "### 1. Answer time, correction already there "
+        f"({n} cycles of 12 ms, {part1['packet_bytes']}-byte `<Rob>` with AIPos/ASPos)",
+        markdown_table(["what", "n", "p50 us", "p99 us", "max us"], rows),
+        f"Answers carrying the responder's correction: {part1['carried']} of {n}; "
+        f"no answer within 100 ms (counted as missing, not in the round trips): "
+        f"{part1['missing']}. Target p99 <= 1 ms inside the "
+        f"adapter: **{'met' if p99_ok else 'missed'}**.",
+        *(_whole_cell_text(p) for p in parts2)])
+
+
+def _whole_cell_text(part2: dict) -> str:
+    """Part 2's table and verdict for one run."""
     last = part2["last"]
     cycles = last.ipoc - part2["first"]
     c = part2["status"].get("counters", {})
@@ -231,20 +245,12 @@ def report(part1: dict, part2: dict, uptime_before: str) -> str:
     late_adapter, late_controller = c.get("late") or 0, last.delay
     met = late_adapter == 0 and late_controller == 0 and last.status == "running"
     return "\n\n".join([
-        f"Load before the run: `{uptime_before}` (2 cores shared with other work).",
-        "### 1. Answer time, correction already there "
-        f"({n} cycles of 12 ms, {part1['packet_bytes']}-byte `<Rob>` with AIPos/ASPos)",
-        markdown_table(["what", "n", "p50 us", "p99 us", "max us"], rows),
-        f"Answers carrying the responder's correction: {part1['carried']} of {n}; "
-        f"no answer within 100 ms (counted as missing, not in the round trips): "
-        f"{part1['missing']}. Target p99 <= 1 ms inside the "
-        f"adapter: **{'met' if p99_ok else 'missed'}**.",
-        "### 2. Whole cell in realtime over UDP (robot-adapter rsi-udp <-> krc-emulator)",
+        "### 2. Whole cell in realtime over UDP (robot-adapter rsi-udp <-> krc-emulator), "
+        + (f"SCHED_FIFO {part2['rt_priority']}" if part2["rt_priority"] else
+           "normal scheduling"),
         ("The adapter, the fusion-servo and the emulator with `--rt-priority "
-         f"{part2['rt_priority']}` (SCHED_FIFO for every thread of each; "
-         f"`--rt-priority {part2['rt_priority']}` of this script)." if part2["rt_priority"]
-         else "Normal scheduling (`--rt-priority P` of this script puts the adapter, the "
-              "servo and the emulator under SCHED_FIFO P)."),
+         f"{part2['rt_priority']}` (SCHED_FIFO for every thread of each)."
+         if part2["rt_priority"] else "Every service at normal priority."),
         markdown_table(["what", "value"], cell_rows),
         f"Target 0 late answers in {cycles} cycles: **{'met' if met else 'missed'}** "
         f"(late on this run: {late_adapter} zero answers from the adapter, {late_controller} "
@@ -256,18 +262,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cycles-answer", type=int, default=3000)
     parser.add_argument("--cycles-cell", type=int, default=10000)
-    parser.add_argument("--rt-priority", type=int, default=0, metavar="P",
-                        help="part 2 with the adapter, the servo and the emulator under "
-                             "SCHED_FIFO P (--rt-priority of each; 0 = normal scheduling)")
+    parser.add_argument("--rt-priority", type=int, nargs="+", default=[0], metavar="P",
+                        help="run part 2 once per P: the adapter, the servo and the emulator "
+                             "under SCHED_FIFO P (--rt-priority of each; 0 = normal "
+                             "scheduling), e.g. --rt-priority 0 50 side by side")
     args = parser.parse_args()
     uptime_before = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     part1 = answer_time(args.cycles_answer)
     print("part 1:", part1["status"].get("answer_us"), "carried", part1["carried"], flush=True)
-    part2 = whole_cell(args.cycles_cell, args.rt_priority)
-    print("part 2:", part2["status"].get("counters"), part2["last"], flush=True)
-    body = report(part1, part2, uptime_before)
+    parts2 = []
+    for priority in args.rt_priority:
+        parts2.append(whole_cell(args.cycles_cell, priority))
+        print("part 2:", parts2[-1]["status"].get("counters"), parts2[-1]["last"], flush=True)
+    body = report(part1, parts2, uptime_before)
     print(body)
-    rt = f" --rt-priority {args.rt_priority}" if args.rt_priority else ""
+    rt = " --rt-priority " + " ".join(map(str, args.rt_priority)) if any(args.rt_priority) \
+        else ""
     write_section("rsi", "RSI XML over UDP (robot-adapter rsi-udp backend)", body,
                   command="python -m tests.benchmarks.bench_rsi" + rt)
 
