@@ -83,31 +83,37 @@ def time_demo(lockstep: bool) -> tuple[float, int, str]:
 def _rows(res: dict) -> list[list[object]]:
     runs = res["runs"]
     if not runs:
-        return [[res["estimator"], res["model"], "-", "-", "-", "-", "-"]]
+        return [[res["estimator"], res["model"], "-", "-", "-", "-", "-", "-"]]
     paper, rand = runs[0], runs[1:]
     ks = [r["k"] for r in rand if r["k"] is not None]
     rms = np.max([r["rms"] for r in runs if r["k"] is not None] or [np.full(6, np.nan)], axis=0)
     return [[res["estimator"], res["model"], paper["k"] if paper["k"] is not None else "no",
              f"{len(ks)}/{len(rand)}", f"{np.median(ks):.0f} / {max(ks)}" if ks else "-",
-             sum(r["diverged"] for r in runs),
+             f"{sum(k <= 15 for k in ks)}/{len(rand)}", sum(r["diverged"] for r in runs),
              f"{rms[:3].max():.4f} mm, {rms[3:].max():.6f} rad"]]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--random", type=int, default=10, help="random initial errors")
+    parser.add_argument("--random", type=int, default=50,
+                        help="random initial errors for gm, the cell's estimator (default 50)")
+    parser.add_argument("--random-baselines", type=int, default=10, metavar="N",
+                        help="the first N of them for gm-paper and ls, side by side (default "
+                             "10)")
     parser.add_argument("--quick", action="store_true", help="short training, 3 random")
     parser.add_argument("--no-demo", action="store_true", help="skip timing `ibvs demo`")
     args = parser.parse_args()
     config = ROOT / ("tests/data/cell-fast.toml" if args.quick else "deploy/cell.toml")
     n_random = 3 if args.quick else args.random
+    n_base = min(n_random, 3 if args.quick else args.random_baselines)
     work = Path(os.environ.get("TMPDIR", "/tmp")) / f"bench-demo-{os.getpid()}"
     errors = scenario_errors(n_random)
-    results = [run_estimator(e, errors, work, config) for e in ("gm", "gm-paper", "ls")]
+    results = [run_estimator("gm", errors, work, config)]
+    results += [run_estimator(e, errors[:n_base + 1], work, config) for e in ("gm-paper", "ls")]
     rows = [row for res in results for row in _rows(res)]
     table = markdown_table(["estimator", "model", "cycles, paper's error",
-                            f"converged, {n_random} random", "cycles median / max", "diverged",
-                            "worst steady RMS"], rows)
+                            "converged, random", "cycles median / max", "<= 15 cycles",
+                            "diverged", "worst steady RMS"], rows)
     body = [f"Real processes over Zenoh (lockstep), config `{config.relative_to(ROOT)}`, "
             f"training with the lamp and sparks on, {SERVO_CYCLES} servo cycles per scenario; "
             f"random errors uniform in +-10 mm, +-2.5 deg (seed 7), each from where the last "

@@ -170,9 +170,14 @@ estimators fitted on the same samples.
 
 The per-cycle step limit alone needs ceil(max |e_i| / step_i) cycles just to *command* the
 correction (3.9 mm, 0.29 deg per cycle): over these trials median {np.median(b):.0f}, max
-{b.max()}, and {int(np.sum(b > 8))} of {b.size} need more than 8; the arm's lag adds about 8-9
-cycles to get from there within tolerance. Initial rotations beyond about 0.02 rad therefore
-cannot converge in 15 cycles with this controller's limits, whatever the servo law.
+{b.max()}, and {int(np.sum(b > 8))} of {b.size} need more than 8. Without the lag plan
+(`servo.lag_plan = false`) the commanded pose gets to the target in that many cycles and the
+lagging arm needs about 8 more; with it the commanded pose leads the arm (past the target and
+back), which gets the arm there about 4 cycles sooner. What keeps the worst trials above 15
+cycles with a frame every 2nd cycle is the settling of the other DOFs: J is fitted at the
+nominal pose, so a 2.5 deg rotation shows up as an error of 1-3 tolerances on the others,
+which fresh frames only every 2nd cycle take a few cycles to settle (a frame every cycle:
+max 14).
 
 Total benchmark time {time.perf_counter() - t_start:.0f} s.
 """
@@ -189,8 +194,14 @@ Notes:
   paper's +-2.5 deg sweeps the simulated features curve away from a straight line by up to
   1.3 px, which a straight line with a noise-sized sigma would take for outliers.
 - Servo law beyond the paper (`common/control.py`): Smith-predictor lag compensation
-  (e = J+ (f - f_d) + (RSol - RIst)), a per-corner motion-consistency gate plus a GM solve
-  over the 8 rows, and hold when the rows left are ill-conditioned.
+  (e = J+ (f - f_d) + (RSol - RIst)), the lag plan (`common/arm_plan.py`: per DOF, the step
+  whose rollout on the arm model brings the arm into the band soonest; the plain step inside
+  the band), a per-corner motion-consistency gate plus a GM solve over the 8 rows, and hold
+  when the rows left are ill-conditioned.
+- Not explained yet: with a frame every cycle the worst steady RMS of the converged trials is
+  0.25 mm / 0.00033 rad, from one trial that converged and was later pulled off (the same
+  with and without the lag plan: 0.27 mm before it); the cell's default, a frame every 2nd
+  cycle, stays at 0.021 mm.
 - Training in fast mode: lamp episodes about a fifth of the time per camera (each spans 2-6
   consecutive poses), sparks on 5 % of the frames, 1 % lost corners. When a lamp covers too
   much of one sweep the support test rejects the model ("model rejected": no servoing, as in
