@@ -30,10 +30,20 @@ VOLUME_MM_RAD = np.array([10.0, 10.0, 10.0, 0.0436, 0.0436, 0.0436])
 
 
 def scenario_errors(n_random: int, seed: int = 7) -> list[np.ndarray]:
-    """The paper's initial error, then ``n_random`` uniform in the trained volume."""
+    """The paper's initial error, then ``n_random`` in the trained volume: sizes uniform in
+    [0, volume] per DOF, each sign the one that brings the robot back towards where it
+    started. A scenario starts from where the last one ended, so with random signs the
+    robot's total correction would wander off (50 of them crossed the controller's 6 deg
+    envelope); this way it stays within one volume of the start."""
     rng = np.random.default_rng(seed)
-    return [np.array(PAPER_INITIAL_ERROR_MM_RAD)] + [
-        rng.uniform(-VOLUME_MM_RAD, VOLUME_MM_RAD) for _ in range(n_random)]
+    errors = [np.array(PAPER_INITIAL_ERROR_MM_RAD)]
+    total = errors[0].copy()
+    for _ in range(n_random):
+        size = rng.uniform(0.0, VOLUME_MM_RAD)
+        err = np.where(total > 0, -size, size)
+        total += err
+        errors.append(err)
+    return errors
 
 
 def judge(cell: CellRun, start: int) -> dict:
@@ -116,9 +126,11 @@ def main() -> None:
                             "diverged", "worst steady RMS"], rows)
     body = [f"Real processes over Zenoh (lockstep), config `{config.relative_to(ROOT)}`, "
             f"training with the lamp and sparks on, {SERVO_CYCLES} servo cycles per scenario; "
-            f"random errors uniform in +-10 mm, +-2.5 deg (seed 7), each from where the last "
-            f"scenario ended. Converged = within 0.1 mm / 0.0002 rad on every DOF for "
-            f"{STAY_CYCLES} cycles. Targets: <= 15 cycles, RMS <= 0.05 mm / 0.0001 rad.", "",
+            f"random errors of sizes uniform in 0-10 mm, 0-2.5 deg (seed 7), each from where "
+            f"the last scenario ended, its signs those that bring the robot back towards the "
+            f"start (random signs took it past the controller's 6 deg envelope). Converged = "
+            f"within 0.1 mm / 0.0002 rad on every DOF for {STAY_CYCLES} cycles. Targets: <= 15 "
+            f"cycles, RMS <= 0.05 mm / 0.0001 rad.", "",
             table, ""]
     if not args.no_demo:
         demo_rows = []

@@ -112,14 +112,16 @@ def _answer_states(states: queue.SimpleQueue, pub, stop: threading.Event) -> Non
         pub.put(RobotCorrection(ipoc=ipoc + 1, rkorr=_rkorr(ipoc + 1)))
 
 
-def answer_time(cycles: int) -> dict:
-    """Part 1: the adapter against this script as the controller."""
+def answer_time(cycles: int, rt_priority: int = 0) -> dict:
+    """Part 1: the adapter (under SCHED_FIFO ``rt_priority`` if not 0) against this script as
+    the controller."""
     cell, endpoint = "b" + uuid.uuid4().hex[:8], f"tcp/127.0.0.1:{free_port()}"
     rsi = ("127.0.0.1", free_port(socket.SOCK_DGRAM))
+    rt = ["--rt-priority", str(rt_priority)] if rt_priority else []
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "robot-adapter", "--cell", cell, "--listen",
          endpoint, "--connect", endpoint, "--log-level", "warning", "--backend", "rsi-udp",
-         "--rsi-listen", f"{rsi[0]}:{rsi[1]}", "--rsi-link-timeout", "5"],
+         "--rsi-listen", f"{rsi[0]}:{rsi[1]}", "--rsi-link-timeout", "5", *rt],
         cwd=ROOT, start_new_session=True)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
@@ -157,7 +159,8 @@ def answer_time(cycles: int) -> dict:
         proc.wait(timeout=30)
     status = reply.data if reply is not None else {}
     return {"rtt_us": rtt_us, "carried": carried, "missing": missing, "status": status,
-            "packet_bytes": len(format_rob(RobPacket(1, POSE, POSE, 0, AXES, AXES)))}
+            "packet_bytes": len(format_rob(RobPacket(1, POSE, POSE, 0, AXES, AXES))),
+            "rt_priority": rt_priority}
 
 
 def whole_cell(cycles: int, rt_priority: int = 0) -> dict:
@@ -198,7 +201,14 @@ def whole_cell(cycles: int, rt_priority: int = 0) -> dict:
             "load": load, "rt_priority": rt_priority}
 
 
-def report(part1: dict, parts2: list[dict], uptime_before: str) -> str:
+def report(parts1: list[dict], parts2: list[dict], uptime_before: str) -> str:
+    return "\n\n".join([
+        f"Load before the run: `{uptime_before}` (2 cores shared with other work).",
+        *(_answer_time_text(p) for p in parts1), *(_whole_cell_text(p) for p in parts2)])
+
+
+def _answer_time_text(part1: dict) -> str:
+    """Part 1's table and verdict for one run."""
     s = part1["status"]
     inside = s.get("answer_us", {})
     rows = [["adapter: packet in -> answer out (inside the adapter, last 8192)",
@@ -207,16 +217,16 @@ def report(part1: dict, parts2: list[dict], uptime_before: str) -> str:
             ["peer: <Rob> sent -> <Sen> received (round trip)", *stats_us(part1["rtt_us"])]]
     n = len(part1["rtt_us"]) + part1["missing"]
     p99_ok = inside.get("p99", float("inf")) <= 1000.0
+    rt = part1.get("rt_priority", 0)
     return "\n\n".join([
-        f"Load before the run: `{uptime_before}` (2 cores shared with other work).",
         "### 1. Answer time, correction already there "
-        f"({n} cycles of 12 ms, {part1['packet_bytes']}-byte `<Rob>` with AIPos/ASPos)",
+        f"({n} cycles of 12 ms, {part1['packet_bytes']}-byte `<Rob>` with AIPos/ASPos), "
+        + (f"the adapter under SCHED_FIFO {rt}" if rt else "normal scheduling"),
         markdown_table(["what", "n", "p50 us", "p99 us", "max us"], rows),
         f"Answers carrying the responder's correction: {part1['carried']} of {n}; "
         f"no answer within 100 ms (counted as missing, not in the round trips): "
         f"{part1['missing']}. Target p99 <= 1 ms inside the "
-        f"adapter: **{'met' if p99_ok else 'missed'}**.",
-        *(_whole_cell_text(p) for p in parts2)])
+        f"adapter: **{'met' if p99_ok else 'missed'}**."])
 
 
 def _whole_cell_text(part2: dict) -> str:
@@ -263,18 +273,20 @@ def main() -> None:
     parser.add_argument("--cycles-answer", type=int, default=3000)
     parser.add_argument("--cycles-cell", type=int, default=10000)
     parser.add_argument("--rt-priority", type=int, nargs="+", default=[0], metavar="P",
-                        help="run part 2 once per P: the adapter, the servo and the emulator "
-                             "under SCHED_FIFO P (--rt-priority of each; 0 = normal "
-                             "scheduling), e.g. --rt-priority 0 50 side by side")
+                        help="run both parts once per P: the adapter (and in part 2 the servo "
+                             "and the emulator) under SCHED_FIFO P (--rt-priority of each; 0 = "
+                             "normal scheduling), e.g. --rt-priority 0 50 side by side")
     args = parser.parse_args()
     uptime_before = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    part1 = answer_time(args.cycles_answer)
-    print("part 1:", part1["status"].get("answer_us"), "carried", part1["carried"], flush=True)
+    parts1 = [answer_time(args.cycles_answer, priority) for priority in args.rt_priority]
+    for part1 in parts1:
+        print("part 1:", part1["status"].get("answer_us"), "carried", part1["carried"],
+              flush=True)
     parts2 = []
     for priority in args.rt_priority:
         parts2.append(whole_cell(args.cycles_cell, priority))
         print("part 2:", parts2[-1]["status"].get("counters"), parts2[-1]["last"], flush=True)
-    body = report(part1, parts2, uptime_before)
+    body = report(parts1, parts2, uptime_before)
     print(body)
     rt = " --rt-priority " + " ".join(map(str, args.rt_priority)) if any(args.rt_priority) \
         else ""
