@@ -76,12 +76,14 @@ RUNS = {  # name: (adapter flags, servo flags, hog on, camera.frame_every); with
     "hog-rt50": (("--rt-priority", "50"), ("--rt-priority", "50"), True, 2),
     "rt50-budget1": (("--rt-priority", "50", *NO_LIMIT),
                      ("--rt-priority", "50", "--answer-budget-ms", "1"), False, 2),
+    "rt50-budget0": (("--rt-priority", "50", *NO_LIMIT),
+                     ("--rt-priority", "50", "--answer-budget-ms", "0"), False, 2),
 }
 """``normal``: the cell as configured (a frame every 2nd cycle, the servo answering ahead);
 ``every-frame``: a frame every cycle; ``same-cycle``: a frame every cycle and each cycle
 answered from its own frames (the design before the pipelined answer, as a baseline);
-``rt50``: the adapter and the servo under SCHED_FIFO 50 (every thread); ``rt50-budget1``: and
-a late cycle answered 1 ms after its state, not 2."""
+``rt50``: the adapter and the servo under SCHED_FIFO 50 (every thread); ``rt50-budget1`` /
+``rt50-budget0``: and a late cycle answered 1 ms / at once after its state, not 2."""
 
 
 def config_with_frame_every(config: Path, frame_every: int, work: Path) -> Path:
