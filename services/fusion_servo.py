@@ -11,8 +11,8 @@ and every cycle is answered with one ``robot/correction``. Two ways to answer
   the 12 ms deadline does not depend on how fast four cameras render and track on a busy
   machine (they have a whole cycle). The price is one cycle more of feature latency, which
   the lag compensation takes into account (it uses the pose the frames were taken at).
-  A correction not sent when state n arrives is sent at the latest ``--answer-budget-ms``
-  later: from the newest frames that all came (at most two frames older), else with the
+  A correction not sent when state n arrives is sent ``--answer-budget-ms`` later (default
+  at once): from the newest frames that all came (at most two frames older), else with the
   corners that came.
 * ``same-cycle``: cycle n's correction from the frames of cycle n, sent when its four
   corners are in or ``--answer-budget-ms`` after state n (the paper's loop; it needs the
@@ -96,6 +96,12 @@ STARTUP_WAIT_S = 0.2
 """Until every camera has been heard once, a cycle waits at most this long for frames."""
 CORNER_HEARD_CYCLES = 50
 """A corner older than this many cycles does not count as a heartbeat (a replay)."""
+AHEAD_BUDGET_MS = 0.0
+"""Ahead, a cycle whose frames are not all in when its state arrives goes out at once from the
+newest frames that all came (their late group completes them later). Measured against 2 ms and
+1 ms (docs/BENCHMARKS.md, cell load rt50-budget*): waiting only sent the answer later (p99 4.9
+ms), and it held no less often (1,076 holds in 10,000 with 2 ms, 562 at once)."""
+SAME_CYCLE_BUDGET_MS = 6.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,7 +118,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--answer-budget-ms", type=float, default=None,
                         help="realtime: answer a cycle this long after its state at the "
                              "latest (ahead: from the newest frames that all came; default "
-                             "2 ms; same-cycle: with the corners that came, default 6 ms)")
+                             f"{AHEAD_BUDGET_MS:g} ms, at once; same-cycle: with the corners "
+                             f"that came, default {SAME_CYCLE_BUDGET_MS:g} ms)")
     add_rt_priority_argument(parser, "the servo loop")
     parser.add_argument("--lockstep-wait-s", type=float, default=2.0,
                         help="lockstep: wait this long for a cycle's four corners")
@@ -534,7 +541,7 @@ def run(args: argparse.Namespace) -> int:
     with Bus(args.cell, "fusion-servo", bus_config_from_args(args)) as bus:
         budget_ms = args.answer_budget_ms
         if budget_ms is None:
-            budget_ms = 2.0 if args.answer == "ahead" else 6.0
+            budget_ms = AHEAD_BUDGET_MS if args.answer == "ahead" else SAME_CYCLE_BUDGET_MS
         service = FusionServo(bus, core, model_path, budget_s=budget_ms / 1000.0,
                               lockstep_wait_s=args.lockstep_wait_s, recording=args.recording,
                               silent_after=args.silent_after, answer=args.answer,

@@ -546,8 +546,9 @@ Latency p50 / p99 / max in ms:
 the publishers at send, same host clock); negative: sent before its state. Answering `ahead`
 (the default), the servo sends cycle n's correction as soon as the corners of the frames of
 cycle n-1 are in (on a cycle without a frame, at once when state n-1 arrives, from the newest
-frames); one not sent when state n arrives goes out at the latest 6 ms later
-(`--answer-budget-ms`). `same-cycle`: when the four corners of cycle n are in, or 6 ms after
+frames); one not sent when state n arrives goes out `--answer-budget-ms` later (2 ms until
+c8ba36d, at once since; the `-budget1` / `-budget0` runs set 1 ms / 0). `same-cycle`: when
+the four corners of cycle n are in, or 6 ms after
 state n. "correction -> adapter": the adapter's own figure (correction
 `t_ns` -> receipt in its callback, its last 8192 cycles). "at probe": the correction's receipt
 in this script (a client of the router: one hop more than the adapter).
