@@ -371,13 +371,26 @@ class BusSide:
         self.inbox = CorrectionInbox()
         self._correction_key = bus.key(RobotCorrection.KEY)
         self._pub = bus.publisher(RobotState, realtime=True)
+        self.answer_us = Ring()
+        """State sent -> its correction received here, us (0: it was here before the state)."""
+        self._sent: tuple[int, float] | None = None  # (ipoc, clock s) of the newest state
 
     def _listen(self) -> None:
         self.bus.subscribe(RobotCorrection.KEY, RobotCorrection, self._on_correction)
         self.bus.queryable(COMMAND_KEY, self._on_command)
 
     def _on_correction(self, msg: RobotCorrection, _key: str) -> None:
-        self.inbox.put(msg.ipoc, msg.seq, msg.rkorr, self.clock())
+        received_at_s = self.clock()
+        self.note_answer(msg.ipoc, received_at_s)
+        self.inbox.put(msg.ipoc, msg.seq, msg.rkorr, received_at_s)
+
+    def note_answer(self, ipoc: int, received_at_s: float) -> None:
+        """Time a correction for the newest state (or one ahead of it, as 0) into
+        :attr:`answer_us`; older ones are not answers to time."""
+        sent = self._sent
+        if sent is None or ipoc < sent[0]:
+            return
+        self.answer_us.add(max(0.0, received_at_s - sent[1]) * 1e6 if ipoc == sent[0] else 0.0)
 
     def _on_command(self, cmd: Command) -> Reply:
         raise NotImplementedError
@@ -395,6 +408,7 @@ class BusSide:
         """Publish a state (the publisher stamps ``seq`` and ``t_ns`` now); its cycle's
         corrections may come from now on."""
         self.inbox.open(msg.ipoc)
+        self._sent = (msg.ipoc, self.clock())
         self._pub.put(msg)
 
     def status_common(self, ipoc: int, status: str, stop_reason: str, active: bool,
@@ -410,7 +424,7 @@ class BusSide:
                 "active": active, "counters": dataclasses.asdict(counters),
                 "bus_rejected": self.bus_rejected, "superseded": inbox.duplicate,
                 "out_of_stream": inbox.out_of_stream, "ahead": inbox.ahead,
-                "stream_resyncs": inbox.stream.resyncs}
+                "stream_resyncs": inbox.stream.resyncs, "answer_us": self.answer_us.summary()}
 
 
 # -- the process: signals, bus, start-up, priority, sleeping ----------------------------------

@@ -98,6 +98,7 @@ class Adapter(BusSide):
     def _on_correction(self, msg: RobotCorrection, _key: str) -> None:
         received_at_s = self.clock()
         self.latency_us.add((time.time_ns() - msg.t_ns) / 1e3)
+        self.note_answer(msg.ipoc, received_at_s)
         self.inbox.put(msg.ipoc, msg.seq, msg.rkorr, received_at_s)
 
     def _on_command(self, cmd: Command) -> Reply:

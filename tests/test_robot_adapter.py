@@ -339,6 +339,21 @@ def test_a_flood_of_other_cycles_never_pushes_out_this_cycles_correction():
     assert side.inbox.ahead == 293  # ipoc 6 (one ahead, seq 1) is the next cycle's answer
 
 
+def test_the_answer_time_counts_from_the_state_sent_and_zero_for_one_already_there():
+    clock = iter([1.000, 1.0005, 1.0030, 1.0100, 1.0101]).__next__
+    side = BusSide(StandInBus(), "lockstep", clock=clock)
+    side.send(side.state_message(ipoc=5, rist=DEFAULT_START_POSE_MM_DEG,
+                                 rsol=DEFAULT_START_POSE_MM_DEG, delay=0, status="running",
+                                 stop_reason=""))  # sent at 1.000
+    side._on_correction(correction(6, 1, 0.5), "")  # the next cycle's, ahead: 0
+    side._on_correction(correction(5, 0, 0.5), "")  # 3 ms after its state
+    side._on_correction(correction(4, 0, 0.5), "")  # an old cycle's: not an answer to time
+    summary = side.answer_us.summary()
+    assert summary["n"] == 2 and summary["max"] == pytest.approx(3000.0, abs=1e-6)
+    counters = KrcController(KrcConfig(seed=1)).state().counters
+    assert side.status_common(5, "running", "", True, counters)["answer_us"] == summary
+
+
 def test_wait_for_holds_the_first_state_until_the_service_is_up():
     cell, endpoint = "t" + uuid.uuid4().hex[:10], f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(

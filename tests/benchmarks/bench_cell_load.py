@@ -379,6 +379,7 @@ def measure(name: str, model: Path, config: Path, cycles: int, hog_core: int,
             "accepted": _delta(status0, status1, "accepted"),
             "skipped": status1.get("skipped_cycles", 0) - status0.get("skipped_cycles", 0),
             "adapter_latency_us": status1.get("latency_us", {}),
+            "adapter_answer_us": status1.get("answer_us", {}),
             "start_lag_us": status1.get("start_lag_us", {}),
             "state_to_corr_pub_us": _pct(pub_us), "state_to_corr_probe_us": _pct(rec_us),
             "unanswered": unanswered, "bare_oneway_us": _pct(np.array(pinger.oneway_us)),
@@ -450,7 +451,8 @@ def report(results: list[dict], commands: list[str]) -> str:
                      r["unanswered"], f"{p99_ms:.2f}", f"{100 * r.get('ahead_share', 0):.0f} %",
                      f"{total:.2f}", "yes" if met else "**no**"])
         lat_rows.append([_label(r), _lat(r["state_to_corr_pub_us"]),
-                         _lat(r["adapter_latency_us"]), _lat(r["state_to_corr_probe_us"]),
+                         _lat(r["adapter_latency_us"]), _lat(r.get("adapter_answer_us", {})),
+                         _lat(r["state_to_corr_probe_us"]),
                          _lat(r["bare_oneway_us"]), _lat(r["bare_rtt_us"])])
         cpu_rows.append([_label(r)] + [f"{r['usage'][n]['cores']:.3f}" for n in _services(r)]
                         + [f"{total:.2f}"])
@@ -472,6 +474,7 @@ def report(results: list[dict], commands: list[str]) -> str:
                                 "cycles", "late", "skipped", "unanswered (probe)", "p99 ms",
                                 "sent before its state", "cell cores", "targets met"], rows),
         latency=markdown_table(["run", "state -> correction sent", "correction -> adapter",
+                                "state sent -> correction at the adapter",
                                 "state -> correction at probe", "bare one-way",
                                 "bare round trip"], lat_rows),
         cpu=markdown_table(["run", *names, "cell total"], cpu_rows),
@@ -550,8 +553,11 @@ frames); one not sent when state n arrives goes out `--answer-budget-ms` later (
 c8ba36d, at once since; the `-budget1` / `-budget0` runs set 1 ms / 0). `same-cycle`: when
 the four corners of cycle n are in, or 6 ms after
 state n. "correction -> adapter": the adapter's own figure (correction
-`t_ns` -> receipt in its callback, its last 8192 cycles). "at probe": the correction's receipt
-in this script (a client of the router: one hop more than the adapter).
+`t_ns` -> receipt in its callback, its last 8192 cycles). "state sent -> correction at the
+adapter": the issue's figure, by the adapter's own clock over its last 8192 cycles (0 for a
+correction already there when the state went out; "-" for runs before the adapter counted
+it). "at probe": the correction's receipt in this script (a client of the router: one hop
+more than the adapter).
 
 CPU in cores (CPU seconds / wall seconds over the window, user + system, `psutil`):
 
