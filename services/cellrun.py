@@ -279,6 +279,15 @@ class CellRun:
             raise UserError(f"training gave no result within {timeout_s:.0f} s")
         return result
 
+    def _new_motion(self) -> None:
+        """``enable`` the robot: a new sensor-guided motion, its Delay counts from 0. The
+        rsi-udp backend refuses it (the real controller decides: its next RSI_ON)."""
+        try:
+            self.ask("robot", "enable")
+        except UserError as exc:
+            if "rsi-udp" not in str(exc):
+                raise
+
     def servo(self, initial_error_mm_rad: list[float], cycles: int,
               from_robot: bool = False) -> int:
         """A new car off by the initial error (of the nominal tool pose, or with
@@ -290,7 +299,7 @@ class CellRun:
         self.ask("sim", "new-car", initial_error=list(map(float, initial_error_mm_rad)),
                  from_robot=from_robot)
         self.watch.wait_cycles(25, 60.0)  # the camera workers pick up the new scene
-        self.ask("robot", "enable")  # a new sensor-guided motion: Delay counts from 0
+        self._new_motion()
         self.ask("servo", "servo")
         start = self.watch.ipoc
         self.watch.wait_cycles(cycles + 2, max(60.0, cycles * 0.5))

@@ -435,12 +435,15 @@ class FusionServo:
 
     def _frames_group(self, frames: RobotState) -> GroupedFeatures:
         """The corners of the frames of ``frames.ipoc`` for a cycle due now: taken when all
-        came or answering same-cycle; ahead with some missing, the corners so far
-        (:meth:`CornerGrouper.peek`), and the group stays open for the rest
-        (:meth:`_late_frames_complete`)."""
+        came or answering same-cycle; ahead with some missing (and no recent complete frames
+        to fall back on), the corners so far (:meth:`CornerGrouper.peek`), and the group
+        stays open for the rest (:meth:`_late_frames_complete`). The frames in hand are
+        dropped then: the cycles after hold until frames all come again, rather than servo
+        now and then on ever older ones while a camera host is cut off."""
         self.watchdog.close()  # the cycle is answered: who was silent counts now
         if self.ahead and not self._frames_in(frames.ipoc):
             self.late_frames = frames
+            self.last_frames = None  # too old or incomplete: cameras gone, not late; hold
             return self.grouper.peek(frames.ipoc)
         return self._take_frames(frames)
 

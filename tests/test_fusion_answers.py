@@ -181,3 +181,24 @@ def test_a_broken_pipeline_restarts_at_once_in_realtime():
     assert servo.cycle is not None and (servo.cycle.ipoc, servo.cycle.frames.ipoc) == (5, 4)
     feed_corners(servo, 4)
     assert servo.core.calls[-1][:2] == (5, 4)
+
+
+def test_cameras_gone_hold_instead_of_servoing_on_ever_older_frames():
+    """Cameras 3 and 4 stop (their host cut off): once a cycle had to go out with the corners
+    that came, the following cycles hold (no frames in hand) until all four come again."""
+    servo, _bus = make_servo(frame_every=2, budget_s=0.0)
+    feed_state(servo, state(1))
+    feed_state(servo, state(2))
+    feed_corners(servo, 2)
+    for ipoc in range(3, 12):
+        feed_state(servo, state(ipoc))
+        if ipoc % 2 == 0:
+            feed_corners(servo, ipoc, cameras=(1, 2))
+    calls = [c[:2] for c in servo.core.calls]
+    first_partial = next(i for i, (ipoc, frames) in enumerate(calls) if frames >= 4
+                         and frames == ipoc - 1)
+    assert all(frames != 2 for _ipoc, frames in calls[first_partial:])  # never back to 2's
+    assert servo.last_frames is None
+    feed_state(servo, state(12))
+    feed_corners(servo, 12)  # all four again: the pipeline runs on them
+    assert servo.core.calls[-1][:2] == (13, 12) and servo.last_frames[0].ipoc == 12
