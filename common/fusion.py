@@ -115,12 +115,14 @@ class FusionCore:
 
     def cycle(self, ipoc: int, features_px: np.ndarray, missing: int, rist_mm_deg: np.ndarray,
               rsol_mm_deg: np.ndarray, robot_running: bool,
-              frames_ipoc: int | None = None) -> CycleOutput:
+              frames_ipoc: int | None = None, late_corners: int = 0) -> CycleOutput:
         """The correction of robot cycle ``ipoc``; ``missing``: how many cameras gave no valid
         corner. The features are those of the frames of ``frames_ipoc`` (default ``ipoc``;
         ``ipoc - 1`` when the service answers ahead), taken at the pose ``rist_mm_deg``;
         ``rsol_mm_deg`` is RSol as it will be in cycle ``ipoc`` (see
-        :func:`predicted_rsol_mm_deg`)."""
+        :func:`predicted_rsol_mm_deg`). ``late_corners``: corners of working cameras that
+        had not come yet; training takes no such frame (a sample must not lose a corner to
+        timing: the support test would count it against the fit)."""
         self.counters.cycles += 1
         self.counters.missing_corners += int(missing)
         if not robot_running:
@@ -133,7 +135,7 @@ class FusionCore:
             self.mode = "idle"
         if self.mode == "train":
             return self._train(ipoc, features_px, rist_mm_deg, rsol_mm_deg,
-                               ipoc if frames_ipoc is None else frames_ipoc)
+                               ipoc if frames_ipoc is None else frames_ipoc, late_corners == 0)
         if self.mode == "servo":
             return self._servo(ipoc, features_px, rist_mm_deg, rsol_mm_deg,
                                ipoc if frames_ipoc is None else frames_ipoc)
@@ -159,9 +161,9 @@ class FusionCore:
         return CycleOutput(ipoc, np.zeros(6), "stopped", np.nan, "robot stopped")
 
     def _train(self, ipoc: int, f: np.ndarray, rist: np.ndarray, rsol: np.ndarray,
-               frames_ipoc: int) -> CycleOutput:
+               frames_ipoc: int, whole_frame: bool) -> CycleOutput:
         assert self._trainer is not None
-        action = self._trainer.step(frames_ipoc, f, rist, rsol)
+        action = self._trainer.step(frames_ipoc, f, rist, rsol, take_frame=whole_frame)
         return CycleOutput(ipoc, action.rkorr_mm_deg, "train", _residual(f, self.model),
                            f"{action.phase}: {action.message}", tuple(action.samples),
                            action.progress, training_finished=action.done)

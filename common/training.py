@@ -258,9 +258,10 @@ class Trainer:
         return pose_difference_mm_rad(target, rsol)
 
     def step(self, ipoc: int, features_px: np.ndarray, rist_mm_deg: np.ndarray,
-             rsol_mm_deg: np.ndarray) -> TrainAction:
+             rsol_mm_deg: np.ndarray, take_frame: bool = True) -> TrainAction:
         """One robot cycle: features (8,) px (NaN where invalid) of the frames of cycle
-        ``ipoc`` (a frame seen before is not taken twice), RIst and RSol (6,) mm/deg.
+        ``ipoc`` (a frame seen before is not taken twice), RIst and RSol (6,) mm/deg;
+        ``take_frame`` False: these features are no frame to take (corners still to come).
 
         Moves toward the current stop by ``clamp(target - RSol)``; once RSol is there and
         ``|RSol - RIst| <= settle_tol`` for ``settle_cycles`` cycles, this cycle's features
@@ -286,6 +287,8 @@ class Trainer:
                                 f" cycles at {self._describe(stop)}; raise "
                                 "training.settle_timeout_cycles or settle_tol_mm/_deg")
                 return self._action(np.zeros(6), [], "failed")
+            return self._action(np.zeros(6), [], "settle")
+        if not take_frame:
             return self._action(np.zeros(6), [], "settle")
         return self._take_frame(int(ipoc), f, stop)
 

@@ -60,7 +60,7 @@ from common.fusion import (
     StateFilter,
     predicted_rsol_mm_deg,
 )
-from common.grouping import CornerGrouper, GroupedFeatures
+from common.grouping import MISSING, CornerGrouper, GroupedFeatures
 from common.jacobian import JacobianModel, model_json
 from common.messages import (
     CameraCorner,
@@ -465,7 +465,8 @@ class FusionServo:
         try:
             out = self.core.cycle(cycle.ipoc, group.features_px, len(group.missing),
                                   np.array(cycle.frames.rist), rsol, s.status == "running",
-                                  frames_ipoc=cycle.frames.ipoc)
+                                  frames_ipoc=cycle.frames.ipoc,
+                                  late_corners=self._late_corners(group))
         except Exception as exc:  # never crash the loop, never send anything but zero then
             self.internal_errors += 1
             log.exception("cycle %d failed; holding", cycle.ipoc)
@@ -478,6 +479,10 @@ class FusionServo:
         self._publish(out)
         if out.training_finished:
             self._finish_training()
+
+    def _late_corners(self, group: GroupedFeatures) -> int:
+        """Cameras waited for whose corner of ``group`` had not come (late, not invalid)."""
+        return sum(group.missing.get(cam) == MISSING for cam in self.watchdog.awaited())
 
     def _publish(self, out: CycleOutput) -> None:
         residual = out.residual_px if np.isfinite(out.residual_px) else float("nan")

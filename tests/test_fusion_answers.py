@@ -25,18 +25,20 @@ class RecordingCore(FusionCore):
     """The real mode machine, its calls kept: (ipoc, frames_ipoc, rist, rsol)."""
 
     calls: list
+    late: list
 
     def cycle(self, ipoc, features_px, missing, rist_mm_deg, rsol_mm_deg, robot_running,
-              frames_ipoc=None):
+              frames_ipoc=None, late_corners=0):
         self.calls.append((ipoc, frames_ipoc, tuple(rist_mm_deg), tuple(rsol_mm_deg)))
+        self.late.append(late_corners)
         return super().cycle(ipoc, features_px, missing, rist_mm_deg, rsol_mm_deg,
-                             robot_running, frames_ipoc)
+                             robot_running, frames_ipoc, late_corners)
 
 
 def make_servo(frame_every: int = 1, budget_s: float = 0.006) -> tuple[FusionServo, StandInBus]:
     cfg = CellConfig()
     core = RecordingCore(task="t", plan=cfg.training, servo_config=cfg.servo)
-    core.calls = []
+    core.calls, core.late = [], []
     bus = StandInBus()
     servo = FusionServo(bus, core, model_path=None, budget_s=budget_s, lockstep_wait_s=2.0,
                         recording=None, frame_every=frame_every)
@@ -127,6 +129,7 @@ def test_without_recent_complete_frames_a_late_cycle_goes_out_with_the_corners_t
     feed_state(servo, state(3))
     assert [c.ipoc for c in corrections(bus)] == [1, 2, 3]
     assert servo.core.calls[-1][:2] == (3, 2) and servo.late_answers == 1
+    assert servo.core.late[-1] == 1  # camera 4's corner: late, so training would not take it
     feed_corners(servo, 2, cameras=(4,))  # late, but its group was left open: complete now
     assert servo.grouper.counters.stale == 0
     assert servo.last_frames is not None and servo.last_frames[0].ipoc == 2

@@ -141,3 +141,25 @@ def test_deterministic():
 def test_nan_median():
     np.testing.assert_array_equal(nan_median(np.array([[1, np.nan], [3, np.nan], [100, np.nan]])),
                                   [3, np.nan])
+
+
+def test_a_frame_with_corners_still_to_come_is_not_taken():
+    """Every other settled cycle's features are flagged incomplete (take_frame=False): no
+    sample ever comes from one of those cycles, and the plan still completes."""
+    plan = TrainingPlan(dofs=("x",), span_mm_deg=(2, 4, 4, 1, 1, 1), fd_frames=2,
+                        frames_per_pose=2)
+    ctl = KrcController(KrcConfig())
+    trainer, taken_on, refused_on = Trainer(plan), [], []
+    for k in range(5000):
+        state = ctl.start_cycle(k * 0.012)
+        whole = k % 2 == 0
+        act = trainer.step(state.ipoc, F_D.copy(), state.rist_mm_deg, state.rsol_mm_deg,
+                           take_frame=whole)
+        (taken_on if act.samples else refused_on).append(whole)
+        ctl.submit_correction(state.ipoc, act.rkorr_mm_deg, k * 0.012)
+        ctl.end_cycle(k * 0.012 + 0.011)
+        if act.done:
+            break
+    assert trainer.done and not trainer.failed
+    assert taken_on and all(taken_on)  # samples only from whole frames
+    assert len(trainer.samples_by_dof()["x"][1]) == plan.frames_per_pose * 3
