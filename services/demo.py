@@ -57,8 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="switch the lamp, sparks and reflections off")
     parser.add_argument("--rt-priority", type=int, default=DEMO_RT_PRIORITY, metavar="P",
                         help="realtime: the robot-adapter and the fusion-servo under "
-                             f"SCHED_FIFO P (default {DEMO_RT_PRIORITY}; needs root or "
-                             "CAP_SYS_NICE, else they warn and run normally; 0 = off)")
+                             f"SCHED_FIFO P (default {DEMO_RT_PRIORITY} = off; 50: far fewer "
+                             "late cycles; needs root or CAP_SYS_NICE, else they warn and "
+                             "run normally)")
     parser.add_argument("--no-fallback", action="store_true",
                         help="realtime: if this machine cannot keep the 12 ms cycle (the robot "
                              "stops after too many late corrections), fail instead of running "
@@ -66,9 +67,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 VOLUME_MM_RAD = np.array([10.0, 10.0, 10.0, 0.0436, 0.0436, 0.0436])
-DEMO_RT_PRIORITY = 50
-"""Realtime demo: the adapter and the servo under SCHED_FIFO 50 (docs/BENCHMARKS.md, cell load:
-on the 2-core test machine 6 late cycles in 10,000 against about 1,000 without)."""
+DEMO_RT_PRIORITY = 0
+"""Realtime demo: normal scheduling by default. SCHED_FIFO 50 for the adapter and the servo
+(``--rt-priority 50``) cuts late cycles from about 1,000 to 2-5 in 10,000 (docs/BENCHMARKS.md,
+cell load), but with it the realtime training's model was refused by the support test (DOF b)
+in 3 of 7 demo runs on the 2-core test machine, which is not understood yet; without it the
+demo trains every time and falls back to lockstep when too many cycles are late."""
 """The trained volume with the default training plan: +-10 mm, +-2.5 deg."""
 
 
