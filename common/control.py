@@ -369,6 +369,11 @@ class ServoController:
                              f"{int(np.flatnonzero(norms == 0)[0])}): no feature sees it; "
                              "retrain that DOF")
         self._col_scale = norms
+        cfg = self.config
+        self._arm_model = ArmModel.from_tau(cfg.arm_lag_tau_cycles, cfg.arm_delay_cycles)
+        self._plan_limits = PlanLimits(cfg.max_step_mm_rad, cfg.converged_mm_rad,
+                                       PLAN_DEADBAND * cfg.converged_mm_rad,
+                                       np.asarray(cfg.kp))
         self.counters = ServoCounters()
         self.reset()
 
@@ -509,10 +514,7 @@ class ServoController:
         first = frames_ipoc - cfg.arm_delay_cycles
         past = [dx + pose_difference_mm_rad(self._commanded_at(j, rsol), rist)
                 for j in range(first, ipoc - 1)] + [e_pred]
-        limits = PlanLimits(self.config.max_step_mm_rad, cfg.converged_mm_rad,
-                            PLAN_DEADBAND * cfg.converged_mm_rad, kp)
-        model = ArmModel.from_tau(cfg.arm_lag_tau_cycles, cfg.arm_delay_cycles)
-        return plan_step(dx, np.array(past), model, limits)
+        return plan_step(dx, np.array(past), self._arm_model, self._plan_limits)
 
     def _commanded_at(self, ipoc: int, default_mm_deg: np.ndarray) -> np.ndarray:
         """RSol after cycle ``ipoc``'s step (mm/deg): as remembered, else the newest one

@@ -280,13 +280,10 @@ class CellRun:
         return result
 
     def _new_motion(self) -> None:
-        """``enable`` the robot: a new sensor-guided motion, its Delay counts from 0. The
-        rsi-udp backend refuses it (the real controller decides: its next RSI_ON)."""
-        try:
+        """``enable`` the emulated robot: a new sensor-guided motion, its Delay counts from
+        0. Not with the rsi-udp backend: there the controller decides (its next RSI_ON)."""
+        if "rsi-udp" not in self.spec.extra_args.get("robot-adapter", ()):
             self.ask("robot", "enable")
-        except UserError as exc:
-            if "rsi-udp" not in str(exc):
-                raise
 
     def servo(self, initial_error_mm_rad: list[float], cycles: int,
               from_robot: bool = False) -> int:

@@ -29,6 +29,7 @@ from common.config import PAPER_INITIAL_ERROR_MM_RAD
 from common.errors import UserError
 from common.messages import RobotState, TrainResult
 from common.pose import DOFS
+from services.adapter_shared import check_rt_priority
 from services.cellconfig import load_cell_config
 from services.cellrun import CellRun, CellSpec, RobotStoppedError, Watch
 
@@ -67,13 +68,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 VOLUME_MM_RAD = np.array([10.0, 10.0, 10.0, 0.0436, 0.0436, 0.0436])
+"""The trained volume with the default training plan: +-10 mm, +-2.5 deg."""
 DEMO_RT_PRIORITY = 0
 """Realtime demo: normal scheduling by default. SCHED_FIFO 50 for the adapter and the servo
 (``--rt-priority 50``) cuts late cycles from about 1,000 to 2-5 in 10,000 (docs/BENCHMARKS.md,
 cell load), but with it the realtime training's model was refused by the support test (DOF b)
 in 3 of 7 demo runs on the 2-core test machine, which is not understood yet; without it the
 demo trains every time and falls back to lockstep when too many cycles are late."""
-"""The trained volume with the default training plan: +-10 mm, +-2.5 deg."""
 
 
 def _raise_interrupt(_signum: int, _frame: object) -> None:
@@ -135,8 +136,7 @@ def check_args(args: argparse.Namespace) -> None:
                         "is only trained there")
     if args.cycles < 60:
         raise UserError("--cycles must be >= 60 (convergence is judged over 50 cycles)")
-    if not 0 <= args.rt_priority <= 99:
-        raise UserError(f"--rt-priority {args.rt_priority}: must be 0 (off) or 1..99")
+    check_rt_priority(args.rt_priority)
 
 
 def _record_path(args: argparse.Namespace) -> Path:
