@@ -280,10 +280,15 @@ class CellRun:
         return result
 
     def _new_motion(self) -> None:
-        """``enable`` the emulated robot: a new sensor-guided motion, its Delay counts from
-        0. Not with the rsi-udp backend: there the controller decides (its next RSI_ON)."""
-        if "rsi-udp" not in self.spec.extra_args.get("robot-adapter", ()):
+        """``enable`` the robot: a new sensor-guided motion, its Delay counts from 0. The
+        rsi-udp backend refuses it (the real controller decides: its next RSI_ON), which is
+        fine. Decided from the adapter's answer, not from :attr:`spec`: a client-only
+        CellRun (the multi-host tests' driver) has no spec."""
+        try:
             self.ask("robot", "enable")
+        except UserError as exc:
+            if "rsi-udp" not in str(exc):
+                raise
 
     def servo(self, initial_error_mm_rad: list[float], cycles: int,
               from_robot: bool = False) -> int:
