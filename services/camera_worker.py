@@ -36,6 +36,7 @@ from common.config import CellConfig
 from common.fusion import StateFilter
 from common.messages import CameraCorner, RobotState, SimScene
 from common.sim import SimCell
+from common.vision.band import PartialImage
 from common.vision.corners import ExtractorParams
 from common.vision.tracker import CornerTracker, TrackerParams
 from services._common import (
@@ -123,16 +124,21 @@ class CornerPipeline:
 
         A source may hand out only the search window (``Grabbed.origin_px``): the tracker then
         works in the window's pixels (its whole-frame fallback searches only the window, never
-        pixels that were not rendered) and its corner is moved back to frame pixels.
+        pixels that were not rendered) and its corner is moved back to frame pixels. Asked for
+        the fast path's band (:meth:`CornerTracker.fast_band`), a source may hand out only that
+        (``Grabbed.complete``): the tracker completes it when it needs more.
         """
         predicted = self._prediction()
-        grabbed = self.source.grab(ipoc, rist_mm_deg, self._roi(predicted))
+        band = None if predicted is None else self.tracker.fast_band(predicted)
+        grabbed = self.source.grab(ipoc, rist_mm_deg, self._roi(predicted), band)
         if grabbed.image is None:
             return float("nan"), float("nan"), False, 0.0, grabbed.reason or "no-frame"
         last = self.tracker.last_valid_px
         origin = np.asarray(grabbed.origin_px, float)
-        result = self.tracker.update(grabbed.image,
-                                     None if predicted is None else predicted - origin,
+        image: np.ndarray | PartialImage = grabbed.image
+        if band is not None and grabbed.complete is not None:
+            image = PartialImage(grabbed.image, band.shifted(-origin), grabbed.complete)
+        result = self.tracker.update(image, None if predicted is None else predicted - origin,
                                      origin_px=grabbed.origin_px)  # the lens is centred
         if result.valid:
             corner_px = np.array([result.x, result.y], float) + origin

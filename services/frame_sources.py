@@ -9,12 +9,18 @@ The camera worker cannot tell them apart.
 that window in full detail when it is given, which is what keeps four cameras at 83 frames/s on
 two cores; real sources ignore it. With ``window_only`` the simulated source hands out just the
 window (``Grabbed.origin_px`` says where it lies in the frame) and computes nothing outside it;
-otherwise the rest of the frame is a cheap coarse fill.
+otherwise the rest of the frame is a cheap coarse fill. Given also a ``band``
+(:meth:`common.vision.tracker.CornerTracker.fast_band`: the pixels the tracker's fast path
+reads), it renders first only the tiles of the window that hold the band (about a fifth of
+the window) and hands out a partial image with a ``complete`` callback that renders the window
+(same pixels: same noise and disturbances); the tracker calls it only when the fast path cannot
+answer from the band.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -24,9 +30,18 @@ import numpy as np
 
 from common.errors import UserError
 from common.sim import DisturbanceConfig, Disturber, SimCell
-from common.sim.disturb import KINDS
-from common.sim.render import CameraView, clip_roi, render_image
+from common.sim.disturb import KINDS, Disturbance
+from common.sim.render import (
+    CameraView,
+    clip_roi,
+    exact_margin_px,
+    noise_offset,
+    render_tiles,
+    render_with_noise,
+)
+from common.vision.band import Band
 
+BAND_TILE_PX = 32  # the band is rendered in tiles of this side (a 320 px window: 10 x 10)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
 
 
@@ -35,21 +50,24 @@ class Grabbed:
     """One frame: the grey image (or None when the source had none) and what it contained.
 
     ``origin_px`` (x0, y0): where the image's top-left pixel lies in the camera's frame; not
-    (0, 0) only when a source handed out just the ``roi`` window.
+    (0, 0) only when a source handed out just the ``roi`` window. ``complete``: not None when
+    ``image`` is real only inside the ``band`` asked for; it returns the whole image.
     """
 
     image: np.ndarray | None
     reason: str = ""
     disturbances: tuple[str, ...] = ()
     origin_px: tuple[int, int] = (0, 0)
+    complete: Callable[[], np.ndarray] | None = None
 
 
 class FrameSource(Protocol):
     """What a camera worker needs from a camera."""
 
     def grab(self, ipoc: int, rist_mm_deg: np.ndarray,
-             roi: tuple[int, int, int, int] | None) -> Grabbed:
-        """The frame for robot cycle ``ipoc`` (actual pose ``rist_mm_deg``)."""
+             roi: tuple[int, int, int, int] | None, band: Band | None = None) -> Grabbed:
+        """The frame for robot cycle ``ipoc`` (actual pose ``rist_mm_deg``); ``roi`` and
+        ``band`` (frame px) are hints a source may use to make fewer pixels."""
         ...
 
     def close(self) -> None:
@@ -78,7 +96,7 @@ class DirectorySource:
         self.index = 0
 
     def grab(self, ipoc: int, rist_mm_deg: np.ndarray,
-             roi: tuple[int, int, int, int] | None) -> Grabbed:
+             roi: tuple[int, int, int, int] | None, band: Band | None = None) -> Grabbed:
         if self.index >= len(self.files):
             if not self.loop:
                 return Grabbed(None, "end-of-files")
@@ -102,7 +120,7 @@ class CaptureSource:
                             f"or camera device")
 
     def grab(self, ipoc: int, rist_mm_deg: np.ndarray,
-             roi: tuple[int, int, int, int] | None) -> Grabbed:
+             roi: tuple[int, int, int, int] | None, band: Band | None = None) -> Grabbed:
         ok, image = self.capture.read()
         if not ok:
             return Grabbed(None, "no-frame")
@@ -205,18 +223,46 @@ class SimSource:
         self.rng = np.random.default_rng([seed, self.camera])
 
     def grab(self, ipoc: int, rist_mm_deg: np.ndarray,
-             roi: tuple[int, int, int, int] | None) -> Grabbed:
+             roi: tuple[int, int, int, int] | None, band: Band | None = None) -> Grabbed:
         pose = self.delay.push(rist_mm_deg)
         active = self.disturber.next_frame(self.camera) if self.disturb else ()
         box = None if roi is None else _clip_or_none(roi, *self.cell.image_size)
         if box is None or not self.window_only:
             frame = self.cell.render(self.camera, pose, self.car_pose, self.rng, active, box)
             return Grabbed(frame.image, "", frame.disturbances)
-        view, (x, y, w, h) = window_view(self.cell.camera_view(self.camera, pose, self.car_pose),
-                                         box, self.margin_px)
-        image = render_image(view, self.scene, self.look, self.rng, active)[y:y + h, x:x + w]
+        view = self.cell.camera_view(self.camera, pose, self.car_pose)
+        noise_xy = noise_offset(self.rng)
         kinds = tuple(k for k in KINDS if any(d.kind == k for d in active))
-        return Grabbed(image, "", kinds, origin_px=(box[0], box[1]))
+        origin = (box[0], box[1])
+
+        def window() -> np.ndarray:
+            return self._window_pixels(view, box, noise_xy, active)
+
+        tiles = None if band is None else self._band_tiles(band, box)
+        if tiles is None:
+            return Grabbed(window(), "", kinds, origin_px=origin)
+        image = np.zeros((box[3], box[2]), np.uint8)
+        pixels = render_tiles(view, self.scene, self.look, tiles, BAND_TILE_PX, noise_xy, active)
+        for (tx, ty), tile in zip(tiles - np.array(origin), pixels, strict=True):
+            image[ty:ty + BAND_TILE_PX, tx:tx + BAND_TILE_PX] = tile
+        return Grabbed(image, "", kinds, origin_px=origin, complete=window)
+
+    def _window_pixels(self, view: CameraView, box: tuple[int, int, int, int],
+                       noise_xy: tuple[int, int], active: Sequence[Disturbance]) -> np.ndarray:
+        """The whole window ``box`` (x0, y0, w, h), rendered with its blur margin."""
+        sub, (x, y, w, h) = window_view(view, box, self.margin_px)
+        return render_with_noise(sub, self.scene, self.look, noise_xy, active)[y:y + h, x:x + w]
+
+    def _band_tiles(self, band: Band, box: tuple[int, int, int, int]) -> np.ndarray | None:
+        """Top-left corners of the window's tiles that hold ``band``, or None when the window
+        is not a whole number of tiles or a tile's margin would leave the frame."""
+        x0, y0, w, h = box
+        W, H = self.cell.image_size
+        m = exact_margin_px(self.look)
+        if w % BAND_TILE_PX or h % BAND_TILE_PX or x0 < m or y0 < m or x0 + w + m > W \
+                or y0 + h + m > H:
+            return None
+        return band.tiles(box, BAND_TILE_PX)
 
     def close(self) -> None:
         """Nothing to release."""

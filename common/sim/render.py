@@ -19,7 +19,9 @@ Pipeline per pixel centre ``(u, v)`` of the rendered region (section 4's CCD cam
 
 In ROI mode only the window (plus the blur margin) is rendered in full detail; the rest of the
 frame is a coarse (1/8 resolution, noiseless) upsampled fill meant for display only. Inside the
-window the result equals the full-detail frame for the same rng state.
+window the result equals the full-detail frame for the same rng state. :func:`render_tiles`
+renders only some square tiles (the pixels a tracker will read, :mod:`common.vision.band`),
+each equal to the whole frame's pixels.
 """
 
 from __future__ import annotations
@@ -123,8 +125,10 @@ def _paint(radiance: np.ndarray, view: CameraView, x0: int, y0: int, step: int,
     if not disturbances:
         return
     h, w = radiance.shape
-    du = step * np.arange(w, dtype=np.float32) + np.float32(x0 - view.corner_px[0])
-    dv = step * np.arange(h, dtype=np.float32) + np.float32(y0 - view.corner_px[1])
+    # offsets from the corner in float64 first: exact for any patch origin (integer steps and
+    # px below 1024), so a pixel gets the same float32 offset in a frame, a window or a tile
+    du = (step * np.arange(w) + (x0 - float(view.corner_px[0]))).astype(np.float32)
+    dv = (step * np.arange(h) + (y0 - float(view.corner_px[1]))).astype(np.float32)
     du, dv = du[None, :], dv[:, None]
     patch = Patch(du=du, dv=dv, edge_dirs_px=view.edge_dirs_px, step_px=float(step))
     for d in sorted(disturbances, key=lambda d: d.layer):
@@ -155,6 +159,13 @@ def _blur_margin(look: Look) -> int:
     return int(np.ceil(3.0 * look.blur_sigma_px))
 
 
+def exact_margin_px(look: Look) -> int:
+    """Rows and columns rendered around a region so that its pixels equal a whole-frame
+    render: the blur's reach ``ceil(3 sigma)`` plus the one pixel the coverage's central
+    differences read (:func:`_opening_coverage`)."""
+    return _blur_margin(look) + 1
+
+
 def _detail(view: CameraView, scene: Scene, look: Look, box: tuple[int, ...],
             disturbances: Sequence[Disturbance], noise_xy: tuple[int, int]) -> np.ndarray:
     """Full-detail uint8 pixels of ``box = (x0, y0, w, h)`` (clipped to the image)."""
@@ -171,6 +182,43 @@ def _detail(view: CameraView, scene: Scene, look: Look, box: tuple[int, ...],
     nx, ny = noise_xy
     noise = view.noise[ny + y0:ny + y0 + h, nx + x0:nx + x0 + w]
     return _sensor(blurred, view.gain[y0:y0 + h, x0:x0 + w], noise, look)
+
+
+def render_tiles(view: CameraView, scene: Scene, look: Look, origins_px: np.ndarray,
+                 tile_px: int, noise_xy: tuple[int, int],
+                 disturbances: Sequence[Disturbance] = ()) -> np.ndarray:
+    """Full-detail uint8 pixels (n, T, T) of n square tiles of side ``T = tile_px`` whose
+    top-left pixels are ``origins_px`` (n, 2) int (x, y), in one pass over all of them.
+
+    Each tile is rendered with :func:`exact_margin_px` around it, the extended tiles stacked
+    into one (n (T + 2M), T + 2M) image: the seams between them lie in the margins, which the
+    blur and the coverage's differences of a tile's own pixels never reach, so every tile pixel
+    equals the whole-frame render's (same ``noise_xy``, the tile-noise offset of
+    :func:`noise_offset`). The extended tiles must lie inside the frame (ValueError).
+    """
+    H, W = view.gain.shape
+    origins = np.asarray(origins_px, dtype=np.int64).reshape(-1, 2)
+    n, T, M = len(origins), int(tile_px), exact_margin_px(look)
+    E = T + 2 * M
+    if n == 0:
+        return np.zeros((0, T, T), np.uint8)
+    if origins.min() < M or (origins[:, 0] + T + M).max() > W or \
+            (origins[:, 1] + T + M).max() > H:
+        raise ValueError(f"tiles of {T} px with their {M} px margin must lie inside the "
+                         f"{W}x{H} frame")
+    ext = [(int(x) - M, int(y) - M) for x, y in origins]  # extended tiles' top-left px
+    rays = np.concatenate([view.rays[y:y + E, x:x + E] for x, y in ext])  # (n E, E, 2)
+    radiance = scene_radiance(view, rays, scene, look, 1.0)
+    for i, (x, y) in enumerate(ext if disturbances else ()):
+        _paint(radiance[i * E:(i + 1) * E], view, x, y, 1, disturbances)
+    m = _blur_margin(look)
+    blurred = cv2.GaussianBlur(radiance, (2 * m + 1, 2 * m + 1), look.blur_sigma_px,
+                               borderType=cv2.BORDER_REFLECT_101).reshape(n, E, E)
+    nx, ny = noise_xy
+    gain = np.stack([view.gain[y:y + T, x:x + T] for x, y in origins.tolist()])
+    noise = np.stack([view.noise[ny + y:ny + y + T, nx + x:nx + x + T]
+                      for x, y in origins.tolist()])
+    return _sensor(blurred[:, M:M + T, M:M + T], gain, noise, look)
 
 
 def _coarse_fill(view: CameraView, scene: Scene, look: Look,
@@ -197,16 +245,29 @@ def clip_roi(roi: Sequence[int], width_px: int, height_px: int) -> tuple[int, in
     return x0, y0, x1 - x0, y1 - y0
 
 
+def noise_offset(rng: np.random.Generator) -> tuple[int, int]:
+    """Where a frame's noise starts in the camera's noise tile: two integers drawn from
+    ``rng`` in ``[0, NOISE_PAD_PX)`` (x, y)."""
+    return int(rng.integers(0, NOISE_PAD_PX)), int(rng.integers(0, NOISE_PAD_PX))
+
+
 def render_image(view: CameraView, scene: Scene, look: Look,
                  rng: np.random.Generator, disturbances: Sequence[Disturbance] = (),
                  roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """The (H, W) uint8 frame; ``roi`` (already clipped) limits the full detail to a window.
 
-    Draws exactly two integers from ``rng`` (the noise-tile offset), so a full-frame and an
-    ROI render with equally seeded generators share their noise pixel for pixel.
+    Draws exactly two integers from ``rng`` (the noise-tile offset, :func:`noise_offset`), so
+    a full-frame and an ROI render with equally seeded generators share their noise pixel for
+    pixel.
     """
+    return render_with_noise(view, scene, look, noise_offset(rng), disturbances, roi)
+
+
+def render_with_noise(view: CameraView, scene: Scene, look: Look, noise_xy: tuple[int, int],
+                      disturbances: Sequence[Disturbance] = (),
+                      roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """:func:`render_image` with the noise-tile offset given rather than drawn."""
     H, W = view.gain.shape
-    noise_xy = (int(rng.integers(0, NOISE_PAD_PX)), int(rng.integers(0, NOISE_PAD_PX)))
     if roi is None:
         return _detail(view, scene, look, (0, 0, W, H), disturbances, noise_xy)
     image = _coarse_fill(view, scene, look, disturbances)

@@ -23,6 +23,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from common.vision.band import Band
 from common.vision.corners import (
     CornerFit,
     CornerResult,
@@ -93,10 +94,23 @@ def _rejection(fit: CornerFit, seed: CornerFit, ref: CornerFit, n_requested: tup
     return ""
 
 
+def _strips_inside(band: Band, corner: np.ndarray, fit: CornerFit, t: list[np.ndarray],
+                   reach_px: float) -> bool:
+    """Whether each edge's profiles ``corner + t d_k + s n_k`` (``|s| <= reach_px``, ``t`` from
+    ``t[k][0]`` to ``t[k][-1]``) lie in the band's capsule ``k``: the strip's four vertices."""
+    for k in range(2):
+        d, n = np.asarray(fit.directions[k], float), np.asarray(fit.normals[k], float)
+        ends = corner + np.outer(t[k][[0, -1]], d)
+        if not band.holds(k, np.vstack([ends + reach_px * n, ends - reach_px * n])):
+            return False
+    return True
+
+
 def refit_corner(image: np.ndarray, window: tuple[int, int, int, int], seed: CornerFit,
                  anchor_px: np.ndarray, params: ExtractorParams, checks: RefitChecks, *,
                  reference: CornerFit | None = None, lens: RadialLens | None = None,
-                 lens_equations: bool = False) -> tuple[CornerResult, CornerFit] | str:
+                 lens_equations: bool = False,
+                 band: Band | None = None) -> tuple[CornerResult, CornerFit] | str:
     """Re-measure the seed's two edges in ``image`` (H, W) uint8 within ``window`` (x0, y0, w,
     h) px, the corner assumed at ``anchor_px`` (2,) full-image px.
 
@@ -105,11 +119,13 @@ def refit_corner(image: np.ndarray, window: tuple[int, int, int, int], seed: Cor
     (``t_range_px``), residuals and contrasts the result must match: checking against it, not
     against last frame's, keeps a slow drift from creeping in frame by frame. ``lens``
     (full-image px) and ``lens_equations``: as in :func:`~common.vision.corners.refine_pass`.
+    ``band`` (full-image px): ``image`` is real only there (:mod:`common.vision.band`); a pass
+    whose profiles would leave it is not run ("uncovered").
 
     Returns the valid result (``search`` "window") and its fit in full-image px, or the reason
     the fast path declines ("few-points", "moved", "points-lost", "outliers", "residual",
-    "contrast", "turned", "weak-seed", or an extractor reason): the caller then searches the
-    window.
+    "contrast", "turned", "weak-seed", "uncovered", or an extractor reason): the caller then
+    searches the window (after completing the image, for "uncovered").
     """
     ref = seed if reference is None else reference
     if min(ref.n_points) < checks.min_seed_points:
@@ -121,12 +137,15 @@ def refit_corner(image: np.ndarray, window: tuple[int, int, int, int], seed: Cor
     anchor = np.asarray(anchor_px, float) - (x0, y0)
     reach = params.profile_half_width_px + GUARD_SAMPLES
     crop_lens = None if lens is None else lens.shifted((x0, y0))
+    crop_band = None if band is None else band.shifted((-x0, -y0))
     corner, fit = anchor, seed
     for _ in range(2):  # the second pass only if the corner moved more than a pixel
         t = [ray_samples_inside(corner, fit.directions[k], fit.normals[k], ref.t_range_px[k],
                                 (w, h), reach) for k in range(2)]
         if min(len(tk) for tk in t) < params.min_edge_samples:
             return "few-points"
+        if crop_band is not None and not _strips_inside(crop_band, corner, fit, t, reach):
+            return "uncovered"
         new = refine_pass(crop, corner, fit.directions, fit.normals, t, params, find_tip=False,
                           lens=crop_lens, lens_equations=lens_equations)
         if isinstance(new, str):

@@ -6,6 +6,11 @@ Per frame, cheapest first: the fast path re-measures last frame's two edges arou
 (:mod:`common.vision.refit`, verified against them); if it declines, the window is searched
 (edges, Hough, pair tests); if that fails too, the whole frame.
 
+Partial images (:mod:`common.vision.band`): :meth:`CornerTracker.fast_band` says which pixels
+the fast path will read; a frame source that renders on demand hands over just those
+(:class:`~common.vision.band.PartialImage`), and the tracker completes the image itself
+before anything else reads it, so the result is the whole image's.
+
 Lens self-calibration (plumb line, :mod:`common.vision.lens`): unless the extractor is given a
 known ``lens_k``, the tracker accumulates the plumb-line normal equations of the edges of its
 valid results (whole-frame searches: both edges out to the image border, which pin the lens in
@@ -22,9 +27,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from common.vision.band import BILINEAR_REACH_PX, Band, PartialImage
 from common.vision.corners import CornerFit, CornerResult, ExtractorParams, locate_corner
 from common.vision.lens import LensStats, RadialLens
 from common.vision.refit import RefitChecks, refit_corner
+from common.vision.subpixel import GUARD_SAMPLES
 
 
 @dataclass(frozen=True)
@@ -42,8 +49,10 @@ class TrackerParams:
     None (module docstring), used once its standard error is <= ``lens_max_stderr``;
     ``lens_every``: the fast path adds its equations every this many frames (they cost ~20 us);
     ``lens_gate``: equations farther than this many standard errors from the estimate are
-    dropped. ``frame_size_wh``: the camera's whole frame (W, H) px, on whose centre the lens
-    is; None: the first image updated without an origin.
+    dropped. ``band_slack_px``: how far beyond the first pass's profiles :meth:`fast_band`
+    reaches (the second pass starts from the first's corner and directions).
+    ``frame_size_wh``: the camera's whole frame (W, H) px, on whose centre the lens is; None:
+    the first image updated without an origin.
     """
 
     window_px: tuple[int, int] = (320, 320)
@@ -56,6 +65,7 @@ class TrackerParams:
     lens_max_stderr: float = 0.002
     lens_every: int = 4
     lens_gate: float = 4.0
+    band_slack_px: float = 4.0
     frame_size_wh: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
@@ -65,6 +75,8 @@ class TrackerParams:
             raise ValueError(f"max_jump_px must be > 0 px, got {self.max_jump_px}")
         if self.max_misses < 1:
             raise ValueError(f"max_misses must be >= 1, got {self.max_misses}")
+        if not self.band_slack_px >= 0:
+            raise ValueError(f"band_slack_px must be >= 0 px, got {self.band_slack_px}")
         if not self.lens_max_stderr > 0 or self.lens_every < 1 or not self.lens_gate > 0:
             raise ValueError("TrackerParams: need lens_max_stderr > 0, lens_every >= 1 and "
                              "lens_gate > 0")
@@ -76,7 +88,8 @@ class CornerTracker:
     ``update(image, predicted_px)`` returns a :class:`CornerResult` whose ``search`` says
     whether the window ("window", the fast path included) or the whole frame ("full")
     produced it. Counters: ``n_window``, ``n_full`` (window and whole-frame attempts),
-    ``n_fast`` (window results the fast path gave), ``n_jumps`` (results rejected as jumps);
+    ``n_fast`` (window results the fast path gave), ``n_jumps`` (results rejected as jumps),
+    ``n_completed`` (partial images that had to be completed);
     ``fast_declined`` counts the fast path's reasons for handing over to the search;
     ``lens_stats`` the accumulated plumb-line equations, ``lens_rejected`` the equations the
     gate dropped, :attr:`lens_k` the lens in use (None: straight edges).
@@ -90,6 +103,7 @@ class CornerTracker:
         self.n_full = 0
         self.n_jumps = 0
         self.n_fast = 0
+        self.n_completed = 0
         self.fast_declined: dict[str, int] = {}
         self._seed: CornerFit | None = None  # last valid frame's fit
         self._reference: CornerFit | None = None  # the last search's fit
@@ -186,33 +200,66 @@ class CornerTracker:
         w, h = self.params.window_px
         return (round(anchor_px[0] - w / 2), round(anchor_px[1] - h / 2), w, h)
 
-    def _fast(self, image: np.ndarray, anchor: np.ndarray) -> CornerResult | None:
-        """The fast path's result, or None (counted by reason) when it declines."""
+    def fast_band(self, anchor_px: np.ndarray) -> Band | None:
+        """The pixels (px of the image ``update`` will get, corner assumed at ``anchor_px``)
+        the fast path reads, grown by ``band_slack_px``; None when it will not run (no seed,
+        fast path off): then only a whole image will do."""
+        ref = self._reference if self._reference is not None else self._seed
+        if not self.params.fast_path or self._seed is None or ref is None:
+            return None
+        anchor = np.asarray(anchor_px, float)
+        segments = [[anchor + ref.t_range_px[k][0] * self._seed.directions[k],
+                     anchor + ref.t_range_px[k][1] * self._seed.directions[k]] for k in range(2)]
+        reach = self.params.extractor.profile_half_width_px + GUARD_SAMPLES
+        return Band(np.array(segments), reach + BILINEAR_REACH_PX + self.params.band_slack_px)
+
+    def _refit(self, image: np.ndarray, anchor: np.ndarray,
+               band: Band | None) -> CornerResult | str:
+        """One fast-path attempt: its result, or the reason it declines."""
         prm = self.params
         learn = prm.self_calibrate and self._frames % prm.lens_every == 0
         lens = self._lens_for(for_equations=learn)
         try:
             out = refit_corner(image, self._window(anchor), self._seed, anchor, prm.extractor,
                                prm.refit, reference=self._reference, lens=lens,
-                               lens_equations=learn)
+                               lens_equations=learn, band=band)
         except ValueError:  # the window fell off the image
             out = "outside-window"
         if isinstance(out, str):
-            self.fast_declined[out] = self.fast_declined.get(out, 0) + 1
-            return None
+            return out
         self.n_fast += 1
         res, self._seed = out
         return res
 
-    def _search(self, image: np.ndarray, anchor: np.ndarray | None) -> CornerResult:
+    def _complete(self, partial: PartialImage) -> np.ndarray:
+        self.n_completed += 1
+        return partial.complete()
+
+    def _fast(self, image: np.ndarray, anchor: np.ndarray, partial: PartialImage | None
+              ) -> tuple[CornerResult | None, np.ndarray, PartialImage | None]:
+        """The fast path's result (None when it declines, counted by reason), and the image
+        and partial image to go on with (completed when the band did not hold the profiles)."""
+        out = self._refit(image, anchor, None if partial is None else partial.band)
+        if out == "uncovered" and partial is not None:
+            image, partial = self._complete(partial), None
+            out = self._refit(image, anchor, None)
+        if isinstance(out, str):
+            self.fast_declined[out] = self.fast_declined.get(out, 0) + 1
+            return None, image, partial
+        return out, image, partial
+
+    def _search(self, image: np.ndarray, anchor: np.ndarray | None,
+                partial: PartialImage | None = None) -> CornerResult:
         if anchor is not None:
             H, W = image.shape[:2]
             if -W < anchor[0] < 2 * W and -H < anchor[1] < 2 * H:
                 self.n_window += 1
                 if self.params.fast_path and self._seed is not None:
-                    res = self._fast(image, anchor)
+                    res, image, partial = self._fast(image, anchor, partial)
                     if res is not None:
                         return res
+                if partial is not None:
+                    image, partial = self._complete(partial), None
                 try:
                     res, fit = locate_corner(image, window=self._window(anchor),
                                              params=self._straight,
@@ -222,24 +269,30 @@ class CornerTracker:
                 if res.valid:
                     self._seed = self._reference = fit
                     return res
+        if partial is not None:
+            image = self._complete(partial)
         self.n_full += 1
         res, fit = self._full_search(image)
         self._seed = self._reference = fit
         return res
 
-    def update(self, image: np.ndarray, predicted_px: np.ndarray | None = None, *,
-               origin_px: tuple[float, float] | None = None) -> CornerResult:
+    def update(self, image: np.ndarray | PartialImage, predicted_px: np.ndarray | None = None,
+               *, origin_px: tuple[float, float] | None = None) -> CornerResult:
         """Track the corner in ``image`` (H, W) uint8; ``predicted_px`` (2,) optional px.
 
         ``origin_px`` (x0, y0): where ``image`` lies in the camera's frame when it is only a
         window of it (the lens is centred on the frame, not on the window); without it an
         image smaller than the frame is tracked with straight edges (its place is unknown).
+        A :class:`~common.vision.band.PartialImage` (real only in the band
+        :meth:`fast_band` gave) is completed before anything outside its band is read.
         """
+        partial = image if isinstance(image, PartialImage) else None
+        image = partial.image if partial is not None else image
         self._set_geometry(image, origin_px)
         anchor = self.last_valid_px if predicted_px is None else np.asarray(predicted_px, float)
         if anchor is not None and (anchor.shape != (2,) or not np.all(np.isfinite(anchor))):
             raise ValueError(f"predicted_px must be 2 finite px values, got {predicted_px!r}")
-        res = self._search(image, anchor)
+        res = self._search(image, anchor, partial)
         if res.valid and anchor is not None:
             jump = math.hypot(res.x - anchor[0], res.y - anchor[1])
             if jump > self.params.max_jump_px:
