@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from common.config import CameraConfig
-from common.control import ServoConfig, ServoController
+from common.control import TRAINING_POSE_KEY, ServoConfig, ServoController
 from common.fusion import predicted_rsol_mm_deg
 from common.jacobian import JacobianModel, ModelRejected, build_model
 from common.krc import KrcConfig, KrcController
@@ -275,13 +275,15 @@ def _train(loop: _Loop, plan: TrainingPlan, max_cycles: int) -> tuple[Trainer, i
     raise RuntimeError(f"training did not finish in {max_cycles} cycles")
 
 
-def _fit(trainer: Trainer, estimator: str,
+def _fit(training: TrainingRun, estimator: str,
          sigma_px2: float | None) -> tuple[JacobianModel | None, str]:
+    trainer = training.trainer
     if trainer.failed:
         return None, trainer.failed
     try:
         model = build_model(trainer.samples_by_dof(), task="sunroof", method=estimator,
-                            f_d=trainer.f_d_px, sigma=sigma_px2)
+                            f_d=trainer.f_d_px, sigma=sigma_px2,
+                            training={TRAINING_POSE_KEY: list(training.nominal_pose_mm_deg)})
     except ModelRejected as exc:
         return None, str(exc)
     return model, f"accepted; condition number {model.condition_number:.4g}"
@@ -321,6 +323,8 @@ class TrainingRun:
     cycles: int
     vision: bool
     seed: int
+    nominal_pose_mm_deg: tuple[float, ...] = ()
+    """Where the training was done (the robot's start pose), KUKA mm/deg."""
 
 
 def _features(cell: SimCell, vision: bool, seed: int, disturbances: DisturbanceConfig,
@@ -349,7 +353,8 @@ def train(*, seed: int = 0, vision: bool = False, plan: TrainingPlan | None = No
     feats = _features(cell, vision, seed, disturbances, outliers or TRAIN_OUTLIERS)
     loop = _Loop(cell, _krc(cell, krc_config, seed), feats, ahead, frame_every)
     trainer, cycles = _train(loop, plan or TrainingPlan(), max_cycles)
-    return TrainingRun(trainer, cycles, vision, seed)
+    return TrainingRun(trainer, cycles, vision, seed,
+                       tuple(loop.krc.config.start_pose_mm_deg))
 
 
 def run_scenario(*, seed: int = 0,
@@ -382,7 +387,7 @@ def run_scenario(*, seed: int = 0,
     training = training or train(seed=seed, vision=vision, plan=plan, cell=cell,
                                  krc_config=krc_config, outliers=outliers, ahead=ahead,
                                  frame_every=frame_every)
-    model, message = _fit(training.trainer, estimator, fit_sigma_px2)
+    model, message = _fit(training, estimator, fit_sigma_px2)
     e0 = np.asarray(initial_error_mm_rad, dtype=float)
     common = dict(estimator=estimator, seed=seed, initial_error_mm_rad=e0, model=model,
                   model_message=message, training_cycles=training.cycles,

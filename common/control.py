@@ -18,7 +18,17 @@ only training robust:
   single wrong coordinate the gate missed gets a weight near zero.
 * **Camera loss.** With features missing or rejected, the servo continues on the remaining
   rows only when that sub-Jacobian is still well conditioned (column-scaled condition number
-  <= ``cond_limit``); otherwise it holds (zero correction, mode ``"hold"``, a reason).
+  <= ``cond_limit``); otherwise it coasts for up to ``coast_cycles`` on the last usable
+  frames' estimate (as on a cycle without a frame), then holds (zero correction, mode
+  ``"hold"``, a reason).
+* **J at the arm's pose** (``tool_frame``). The cameras ride on the tool, so the features
+  depend only on the tool's pose relative to the car: ``J(q) = J_tool M(q)`` with
+  ``M(q)`` the KUKA-coordinate kinematics (:func:`kuka_rate_matrix`) and
+  ``J_tool = J M(q_train)^-1`` from the training pose. Every cycle uses ``J(RIst)`` and
+  turns the solve into the pose error by composing the tool's own motion
+  (:func:`move_in_tool_frame`). With the trained J alone a car body turned by 2.5 deg
+  looked like 1-3 tolerances of error on the other DOFs, which only showed once the
+  turned DOF had arrived and cost the worst trials 2-3 cycles.
 
 The correction is never NaN and is clamped per axis to ``max_step_mm`` / ``max_step_deg``
 (the controller's per-cycle limit, KRC_INTERFACE.md). Pure: IPOC and robot state passed in.
@@ -37,15 +47,22 @@ from common.configmap import check_keys
 from common.errors import ConfigError
 from common.pose import (
     add_correction,
+    matrix_from_pose,
     mm_deg_to_mm_rad,
     mm_rad_to_mm_deg,
     pose_difference_mm_rad,
+    pose_from_matrix,
+    rot_y,
+    rot_z,
+    rotation_from_abc_deg,
 )
 
 N_FEATURES = 8
 N_DOFS = 6
 PLAN_DEADBAND = 0.5
 """With ``lag_plan``, arm errors within this fraction of the converged band cost nothing."""
+TRAINING_POSE_KEY = "nominal_pose_mm_deg"
+"""Key of the training's nominal pose (KUKA, mm/deg) in ``JacobianModel.training``."""
 COMMAND_HISTORY_CYCLES = 16
 """Commanded poses kept for the plan (it needs those since the frames' cycle minus d)."""
 
@@ -89,6 +106,22 @@ class ServoConfig:
       first-order lag of this time constant (cycles) after this transport delay (>= 1
       cycle). The KRC-1's figures (KRC_INTERFACE.md; the emulator's defaults: 24 ms = 2
       cycles, 1 cycle); measure a real arm from a recording of RSol and RIst.
+    * ``coast_cycles``: when the frames of cycle m cannot be used (too few or
+      ill-conditioned rows: sparks on two corners, a lost camera), the servo goes on from
+      the last usable frames' estimate, as on a cycle without a frame (Smith predictor,
+      ``dx + (RSol - RIst)`` of those frames), while they are at most this many cycles
+      older than m; then it holds. 0: hold at once (the earlier law). The default 2 covers
+      one lost frame at ``camera.frame_every = 2``.
+    * ``tool_frame``: re-express J at the arm's pose (True; needs the training's nominal
+      pose, ``model.training["nominal_pose_mm_deg"]`` or the ``training_pose_mm_deg``
+      argument, else the trained J is used as it is) or use the trained J everywhere
+      (False). With the cameras on the tool the features depend only on the tool's pose
+      relative to the car, so J is a constant J_tool (per tool-frame motion) times
+      ``M(q)``, the map from KUKA coordinate changes to the tool's own motion at pose q
+      (:func:`kuka_rate_matrix`); a car body turned by 2.5 deg changes ``M`` by up to 4 %
+      of a column, which the trained J takes for errors on the other DOFs. The pose
+      error is then ``RIst`` minus the target ``T(RIst) [Rot(w), v]`` in KUKA
+      coordinates. Only for cameras on the tool: switch off for cameras fixed in the cell.
     """
 
     kp: tuple[float, ...] = (1.0,) * N_DOFS
@@ -112,6 +145,8 @@ class ServoConfig:
     lag_plan: bool = True
     arm_lag_tau_cycles: float = 2.0
     arm_delay_cycles: int = 1
+    coast_cycles: int = 2
+    tool_frame: bool = True
 
     def __post_init__(self) -> None:
         for name in ("kp", "ki", "kd"):
@@ -123,7 +158,7 @@ class ServoConfig:
             if (arr < 0).any():
                 raise ConfigError(f"servo.{name} = {gains!r}: gains must be >= 0")
             object.__setattr__(self, name, tuple(float(g) for g in arr))
-        for name in ("lag_compensation", "lag_plan"):
+        for name in ("lag_compensation", "lag_plan", "tool_frame"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"servo.{name} = {getattr(self, name)!r}: must be true or "
                                   "false")
@@ -175,6 +210,7 @@ _SCALAR_RULES: dict[str, tuple[str, bool, float]] = {
     "integral_limit_rad": ("float", False, 0.0), "converged_mm": ("float", True, 0.0),
     "converged_rad": ("float", True, 0.0), "converged_cycles": ("int", False, 1),
     "arm_lag_tau_cycles": ("float", False, 0.0), "arm_delay_cycles": ("int", False, 1),
+    "coast_cycles": ("int", False, 0),
 }
 
 
@@ -245,6 +281,36 @@ def robust_solve(J: np.ndarray, e_px: np.ndarray, sigma_px2: float,
     return dx, w
 
 
+def kuka_rate_matrix(pose_mm_deg: np.ndarray) -> np.ndarray:
+    """M (6, 6): a small change ``dq`` of the KUKA coordinates (mm, rad) of ``pose_mm_deg``
+    as the tool's own motion ``[v; w] = M dq`` (mm, rad, in the tool frame), i.e.
+    ``T(q + dq) = T(q) [I + [w]x, v]`` to first order: ``v = R^T dp``, ``w = R^T E dabc``
+    with ``E = [z, Rz(A) y, Rz(A) Ry(B) x]`` the axes of A, B, C (R = Rz(A) Ry(B) Rx(C),
+    common.pose). Singular only at B = +-90 deg."""
+    q = np.asarray(pose_mm_deg, dtype=float)
+    a, b = np.radians(q[3:5])
+    R = rotation_from_abc_deg(*q[3:])
+    axes = np.column_stack([[0.0, 0.0, 1.0], rot_z(a) @ [0.0, 1.0, 0.0],
+                            rot_z(a) @ rot_y(b) @ [1.0, 0.0, 0.0]])
+    M = np.zeros((6, 6))
+    M[:3, :3], M[3:, 3:] = R.T, R.T @ axes
+    return M
+
+
+def move_in_tool_frame(pose_mm_deg: np.ndarray, motion_mm_rad: np.ndarray) -> np.ndarray:
+    """The KUKA pose (mm, deg) of ``T(q) [Rot(w), v]``: the tool moved by ``v`` (mm) and
+    turned by the rotation vector ``w`` (rad, Rodrigues), both in its own frame."""
+    v, w = np.asarray(motion_mm_rad[:3], dtype=float), np.asarray(motion_mm_rad[3:], float)
+    angle = float(np.linalg.norm(w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if angle > 0.0:
+        K = K / angle
+    step = np.eye(4)
+    step[:3, :3] = np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
+    step[:3, 3] = v
+    return pose_from_matrix(matrix_from_pose(pose_mm_deg) @ step)
+
+
 def whole_corners(mask_features: np.ndarray) -> np.ndarray:
     """Widen a feature mask (8,) to whole corners: a camera's x and y stand or fall together
     (a spark or glare moves the detected corner, not one of its coordinates)."""
@@ -263,9 +329,11 @@ class ServoOutput:
     """One cycle of the servo.
 
     * ``rkorr_mm_deg`` (6,): the relative correction to send, mm and deg, never NaN.
-    * ``mode``: ``"servo"`` or ``"hold"`` (zero correction; ``reason`` says why).
+    * ``mode``: ``"servo"`` or ``"hold"`` (zero correction; ``reason`` says why). A servo
+      cycle coasting on older frames (``coast_cycles``) says so in ``reason``.
     * ``residual_px``: ``|f - f_d|`` over the valid features (NaN without any), px.
-    * ``dx_est_mm_rad`` (6,): ``J+ (f - f_d)`` on the rows used (NaN when holding).
+    * ``dx_est_mm_rad`` (6,): ``J+ (f - f_d)`` on the rows used, as a pose error with
+      ``tool_frame`` (NaN when holding; the older frames' when coasting).
     * ``e_pred_mm_rad`` (6,): the lag-compensated error the PID acted on (NaN when holding).
     * ``used_features`` (8,) bool; ``rejected_features``: valid features left out this cycle
       (motion gate or GM weight); ``clamped``: the step limit cut the correction;
@@ -293,6 +361,7 @@ class ServoCounters:
     holds: int = 0
     rejected_features: int = 0
     clamped: int = 0
+    coasts: int = 0
 
 
 @dataclass
@@ -340,6 +409,17 @@ class _Gate:
         self.misses[missed] += 1
 
 
+@dataclass(frozen=True)
+class _Estimate:
+    """What a correction is computed from: the arm's error ``dx_mm_rad`` (6,) at the frames'
+    cycle ``frames_ipoc``, RIst of that cycle and RSol of this one (mm/deg)."""
+
+    dx_mm_rad: np.ndarray
+    rist_mm_deg: np.ndarray
+    frames_ipoc: int
+    rsol_mm_deg: np.ndarray
+
+
 def _as_vector(v: Any, n: int, name: str, what: str) -> np.ndarray:
     arr = np.asarray(v, dtype=float)
     if arr.shape != (n,):
@@ -351,10 +431,14 @@ class ServoController:
     """Lag-compensated, outlier-tolerant PID on ``dx_est = J+ (f - f_d)`` (module docstring).
 
     ``model`` needs ``J`` (8, 6) and ``f_d`` (8,); the controller keeps no reference to the
-    caller's arrays. One :meth:`step` per robot cycle, IPOCs increasing.
+    caller's arrays. ``training_pose_mm_deg`` (6,): the KUKA pose the model was trained at
+    (default ``model.training["nominal_pose_mm_deg"]`` if there is one), for
+    ``servo.tool_frame``; :attr:`tool_frame` says whether it is in use. Raises ValueError
+    for a training pose at B = +-90 deg. One :meth:`step` per robot cycle, IPOCs increasing.
     """
 
-    def __init__(self, model: LinearModel, config: ServoConfig | None = None) -> None:
+    def __init__(self, model: LinearModel, config: ServoConfig | None = None,
+                 training_pose_mm_deg: np.ndarray | None = None) -> None:
         J = np.array(model.J, dtype=float)
         f_d = np.array(model.f_d, dtype=float)
         if J.shape != (N_FEATURES, N_DOFS) or not np.isfinite(J).all():
@@ -370,12 +454,34 @@ class ServoController:
                              "retrain that DOF")
         self._col_scale = norms
         cfg = self.config
+        self._J_tool = self._tool_jacobian(model, training_pose_mm_deg)
         self._arm_model = ArmModel.from_tau(cfg.arm_lag_tau_cycles, cfg.arm_delay_cycles)
         self._plan_limits = PlanLimits(cfg.max_step_mm_rad, cfg.converged_mm_rad,
                                        PLAN_DEADBAND * cfg.converged_mm_rad,
                                        np.asarray(cfg.kp))
         self.counters = ServoCounters()
         self.reset()
+
+    def _tool_jacobian(self, model: LinearModel,
+                       training_pose_mm_deg: np.ndarray | None) -> np.ndarray | None:
+        """``J M(q_train)^-1`` (8, 6) with ``servo.tool_frame`` and a known training pose
+        (the argument, else ``model.training["nominal_pose_mm_deg"]``), else None."""
+        pose = training_pose_mm_deg
+        if pose is None:
+            pose = (getattr(model, "training", None) or {}).get(TRAINING_POSE_KEY)
+        if not self.config.tool_frame or pose is None:
+            return None
+        pose = _as_vector(pose, N_DOFS, "training_pose_mm_deg", "X, Y, Z, A, B, C, mm/deg")
+        if not np.isfinite(pose).all() or abs(abs(pose[4]) - 90.0) < 1.0:
+            raise ValueError(f"training pose {pose.tolist()} must be finite and away from "
+                             "B = +-90 deg (where A and C are the same axis)")
+        return self._J @ np.linalg.inv(kuka_rate_matrix(pose))
+
+    @property
+    def tool_frame(self) -> bool:
+        """True when J is mapped to the arm's pose (``servo.tool_frame`` and a training
+        pose known), False when the trained J is used as it is."""
+        return self._J_tool is not None
 
     def reset(self) -> None:
         """Forget the PID state, the gate's references and the convergence count."""
@@ -386,6 +492,7 @@ class ServoController:
         self._converged_run = 0
         self._last_ipoc: int | None = None
         self._commanded: dict[int, np.ndarray] = {}  # ipoc -> RSol after its step, mm/deg
+        self._last_estimate: tuple[np.ndarray, np.ndarray, int] | None = None  # dx, RIst, m
 
     def step(self, ipoc: int, features_px: np.ndarray, rist_mm_deg: np.ndarray,
              rsol_mm_deg: np.ndarray, frames_ipoc: int | None = None) -> ServoOutput:
@@ -414,19 +521,36 @@ class ServoController:
         if not (np.isfinite(rist).all() and np.isfinite(rsol).all()):
             return self._hold(ipoc, residual, valid, 0, "robot state (RIst/RSol) not finite")
         cfg = self.config
-        gated = self._gate.reject(self._J, f, valid, rist, cfg.gate_px,
+        J = self._jacobian_at(rist)
+        gated = self._gate.reject(J, f, valid, rist, cfg.gate_px,
                                   cfg.gate_max_consecutive, cfg.gate_motion_fraction)
-        dx, used, reason = self._estimate(f, valid & ~gated)
+        dx_lin, used, reason = self._estimate(J, f, valid & ~gated)
         rejected = valid & ~used if reason == "" else gated
-        back = rejected & self._consistent(f, dx)
+        back = rejected & self._consistent(J, f, dx_lin)
         self._gate.update(f, (valid & ~rejected) | back, rejected & ~back, rist)
         self.counters.rejected_features += int(rejected.sum())
         if reason:
             self._forget_gate_if_stuck(bool(gated.any()))
-            return self._hold(ipoc, residual, used, int(rejected.sum()), reason)
+            last = self._last_estimate
+            if last is None or frames_ipoc - last[2] > cfg.coast_cycles:
+                return self._hold(ipoc, residual, used, int(rejected.sum()), reason)
+            self.counters.coasts += 1
+            return self._correct(ipoc, _Estimate(*last, rsol), residual, used,
+                                 int(rejected.sum()), f"coasting on the frames of ipoc "
+                                 f"{last[2]}: {reason}")
         self._gated_holds = 0
+        dx = self._pose_error(dx_lin, rist)
+        self._last_estimate = (dx.copy(), rist.copy(), frames_ipoc)
+        return self._correct(ipoc, _Estimate(dx, rist, frames_ipoc, rsol), residual, used,
+                             int(rejected.sum()), "")
+
+    def _correct(self, ipoc: int, est: _Estimate, residual: float, used: np.ndarray,
+                 rejected: int, reason: str) -> ServoOutput:
+        """The correction from an estimate: ``e_pred = dx + (RSol - RIst)``, the
+        proportional step (:meth:`_proportional`), the PID, the per-axis clamp."""
+        dx, rist, rsol = est.dx_mm_rad, est.rist_mm_deg, est.rsol_mm_deg
         e_pred = dx + pose_difference_mm_rad(rsol, rist) if self.config.lag_compensation else dx
-        step = self._proportional(ipoc, frames_ipoc, dx, rist, rsol, e_pred)
+        step = self._proportional(ipoc, est.frames_ipoc, dx, rist, rsol, e_pred)
         u_mm_rad = self._pid(e_pred, step)
         rkorr = clamp_step_mm_deg(u_mm_rad, self.config.max_step_mm_rad)
         limit = self.config.max_step_mm_rad
@@ -434,7 +558,7 @@ class ServoController:
                        or np.any(np.abs(step) >= limit * (1.0 - 1e-9)))  # the plan at it
         self.counters.clamped += int(clamped)
         return ServoOutput(int(ipoc), rkorr, "servo", residual, dx, e_pred, used,
-                           int(rejected.sum()), "", clamped, self._count_converged(e_pred))
+                           rejected, reason, clamped, self._count_converged(e_pred))
 
     def _forget_gate_if_stuck(self, gate_involved: bool) -> None:
         """Holding because of the gate for ``gate_hold_cycles`` cycles in a row: its
@@ -445,13 +569,29 @@ class ServoController:
         if self._gated_holds >= self.config.gate_hold_cycles:
             self._gate, self._gated_holds = _Gate.empty(), 0
 
-    def _consistent(self, f: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    def _jacobian_at(self, rist_mm_deg: np.ndarray) -> np.ndarray:
+        """J (8, 6) at the arm's pose: the trained J, or with the tool-frame model
+        ``J_tool M(RIst)`` (:func:`kuka_rate_matrix`; ``J_tool = J M(q_train)^-1``)."""
+        if self._J_tool is None:
+            return self._J
+        return self._J_tool @ kuka_rate_matrix(rist_mm_deg)
+
+    def _pose_error(self, dx_lin_mm_rad: np.ndarray, rist_mm_deg: np.ndarray) -> np.ndarray:
+        """``dx_est`` (6,) mm/rad: the linear solve as it is, or with the tool-frame model
+        RIst minus the target ``T(RIst) [Rot(w), v]``, ``[v; w] = -M(RIst) dx_lin`` (the
+        tool's own motion that brings the features to f_d), in KUKA coordinates."""
+        if self._J_tool is None:
+            return dx_lin_mm_rad
+        motion = -kuka_rate_matrix(rist_mm_deg) @ dx_lin_mm_rad
+        return pose_difference_mm_rad(rist_mm_deg, move_in_tool_frame(rist_mm_deg, motion))
+
+    def _consistent(self, J: np.ndarray, f: np.ndarray, dx: np.ndarray) -> np.ndarray:
         """Features within ``gate_px`` of ``f_d + J dx`` (the pose the rows in use found):
         a rejected feature that agrees again becomes the gate's reference again."""
         if not np.isfinite(dx).all():
             return np.zeros(N_FEATURES, dtype=bool)
         with np.errstate(invalid="ignore"):
-            return np.abs(f - self._f_d - self._J @ dx) <= self.config.gate_px
+            return np.abs(f - self._f_d - J @ dx) <= self.config.gate_px
 
     def _check_ipoc(self, ipoc: int) -> None:
         if self._last_ipoc is not None and ipoc <= self._last_ipoc:
@@ -459,33 +599,34 @@ class ServoController:
                              "call step once per robot cycle, in order")
         self._last_ipoc = ipoc
 
-    def _estimate(self, f: np.ndarray, usable: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+    def _estimate(self, J: np.ndarray, f: np.ndarray, usable: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, str]:
         """``(dx_est, rows used, "")`` or ``(nan, rows, reason to hold)``.
 
         Robust GM solve on the usable rows; rows it weights below ``min_weight`` are
         dropped and the rest solved by least squares, if they still have <= ``cond_limit``."""
-        reason = self._conditioning_problem(usable)
+        reason = self._conditioning_problem(J, usable)
         if reason:
             return np.full(N_DOFS, np.nan), usable, reason
         rows = np.flatnonzero(usable)
         e_px = f - self._f_d
-        dx, w = robust_solve(self._J[rows], e_px[rows], self.config.gm_sigma_px2)
+        dx, w = robust_solve(J[rows], e_px[rows], self.config.gm_sigma_px2)
         dropped = np.zeros(N_FEATURES, dtype=bool)
         dropped[rows[w < self.config.min_weight]] = True
         used = usable & ~whole_corners(dropped)
         if used.sum() == usable.sum():
             return dx, used, ""
-        reason = self._conditioning_problem(used)
+        reason = self._conditioning_problem(J, used)
         if reason:
             return np.full(N_DOFS, np.nan), used, reason
-        return np.linalg.lstsq(self._J[used], e_px[used], rcond=None)[0], used, ""
+        return np.linalg.lstsq(J[used], e_px[used], rcond=None)[0], used, ""
 
-    def _conditioning_problem(self, used: np.ndarray) -> str:
+    def _conditioning_problem(self, J: np.ndarray, used: np.ndarray) -> str:
         n = int(used.sum())
         if n < N_DOFS:
             return (f"only {n} of 8 features usable (none from {_cameras(~used)}); "
                     f"at least {N_DOFS} needed")
-        cond = scaled_condition_number(self._J[used], self._col_scale)
+        cond = scaled_condition_number(J[used], self._col_scale)
         if cond > self.config.cond_limit:
             return (f"without features of {_cameras(~used)} the Jacobian's scaled condition "
                     f"number is {cond:.3g} > cond_limit {self.config.cond_limit:g}")
