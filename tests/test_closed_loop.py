@@ -13,6 +13,7 @@ from common.closed_loop import (
     run_scenario,
     train,
 )
+from common.control import TRAINING_POSE_KEY, ServoConfig, ServoController
 from common.pose import DOFS, add_correction
 from common.sim import SimCell
 
@@ -76,3 +77,12 @@ def test_cycles_to_converge_needs_the_whole_stay_window():
     assert cycles_to_converge(err, stay=50) == 41
     err[80] = 2 * TOLERANCE_MM_RAD  # 41..79 is shorter than 50, 81..99 too
     assert cycles_to_converge(err, stay=50) is None
+
+
+def test_the_model_carries_the_training_pose_and_the_servo_maps_j_with_it(training):
+    res = run_scenario(seed=3, training=training, servo_cycles=20, steady_cycles=10)
+    cell = SimCell.default()
+    np.testing.assert_array_equal(res.model.training[TRAINING_POSE_KEY],
+                                  cell.nominal_tool_pose_mm_deg)
+    assert ServoController(res.model).tool_frame
+    assert not ServoController(res.model, ServoConfig(tool_frame=False)).tool_frame

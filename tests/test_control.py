@@ -13,12 +13,19 @@ from common.control import (
     ServoConfig,
     ServoController,
     clamp_step_mm_deg,
+    kuka_rate_matrix,
+    move_in_tool_frame,
     robust_solve,
     scaled_condition_number,
 )
 from common.errors import ConfigError
 from common.krc import KrcConfig, KrcController
-from common.pose import add_correction, mm_rad_to_mm_deg, pose_difference_mm_rad
+from common.pose import (
+    add_correction,
+    matrix_from_pose,
+    mm_rad_to_mm_deg,
+    pose_difference_mm_rad,
+)
 
 PAPER_ERROR_MM_RAD = np.array([10.0, 5.0, 10.0, 0.01, 0.01, 0.01])
 TOL = np.array([0.1] * 3 + [0.0002] * 3)
@@ -315,3 +322,98 @@ def test_scaled_condition_number_is_unit_free():
     assert scaled_condition_number(J, scale) == pytest.approx(
         scaled_condition_number(J_deg, np.linalg.norm(J_deg, axis=0)))
     assert scaled_condition_number(J[:5], scale) == float("inf")
+
+
+# -- coasting over unusable frames -------------------------------------------------------------
+
+def _lose_all(first: int, last: int):
+    def spoil(k, f):
+        if first <= k <= last:
+            f[:] = np.nan
+        return f
+    return spoil
+
+
+def test_unusable_frames_coast_on_the_last_estimate_for_coast_cycles_then_hold():
+    J = _jacobian()
+    run = _run(ServoController(_model(J), ServoConfig(coast_cycles=2)), J, 80,
+               spoil=_lose_all(6, 8))
+    outs = run.outputs[5:10]
+    assert [o.mode for o in outs] == ["servo", "servo", "servo", "hold", "servo"]
+    assert [o.reason.startswith("coasting on the frames of ipoc 6: only 0 of 8") for o in outs] \
+        == [False, True, True, False, False]
+    assert "only 0 of 8" in outs[3].reason and outs[4].reason == ""
+    assert np.abs(run.outputs[6].rkorr_mm_deg).max() > 0  # the approach goes on
+    assert _cycles_to_converge(run.error_mm_rad, stay=30) is not None
+
+
+def test_coast_cycles_zero_holds_at_once():
+    J = _jacobian()
+    run = _run(ServoController(_model(J), ServoConfig(coast_cycles=0)), J, 10,
+               spoil=_lose_all(6, 6))
+    assert run.outputs[6].mode == "hold" and run.outputs[7].mode == "servo"
+    np.testing.assert_array_equal(run.outputs[6].rkorr_mm_deg, np.zeros(6))
+
+
+def test_coasting_needs_a_usable_frame_first():
+    servo = ServoController(_model(_jacobian()), ServoConfig(coast_cycles=5))
+    out = servo.step(1, np.full(8, np.nan), np.zeros(6), np.zeros(6))
+    assert out.mode == "hold" and servo.counters.coasts == 0
+
+
+# -- J at the arm's pose (tool_frame) ----------------------------------------------------------
+
+TRAINING_POSE = np.array([1500.0, 0.0, 1300.0, 0.0, 0.0, 180.0])
+
+
+def _tool_motion(pose_mm_deg: np.ndarray, target_mm_deg: np.ndarray) -> np.ndarray:
+    """``[v; w]`` (mm, rad) with ``T(target) = T(pose) [Rot(w), v]`` (w: rotation vector)."""
+    T = np.linalg.inv(matrix_from_pose(pose_mm_deg)) @ matrix_from_pose(target_mm_deg)
+    R = T[:3, :3]
+    angle = np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    w = axis * (angle / (2.0 * np.sin(angle))) if angle > 1e-12 else axis / 2.0
+    return np.concatenate([T[:3, 3], w])
+
+
+def test_kuka_rate_matrix_is_the_first_order_of_moving_in_the_tool_frame():
+    q = np.array([1500.0, 10.0, 1300.0, 12.0, -7.0, 175.0])
+    dq = np.array([0.3, -0.2, 0.1, 1e-4, -2e-4, 3e-4])
+    moved = move_in_tool_frame(q, kuka_rate_matrix(q) @ dq)
+    np.testing.assert_allclose(pose_difference_mm_rad(moved, add_correction(
+        q, mm_rad_to_mm_deg(dq))), 0.0, atol=1e-6)
+    np.testing.assert_allclose(_tool_motion(q, moved), kuka_rate_matrix(q) @ dq, atol=1e-12)
+
+
+def test_tool_frame_estimate_is_exact_where_the_trained_j_sees_cross_coupling():
+    """Cameras on the tool: f = f_d - J_tool [v; w], the tool's motion to the target. The
+    car (target) is turned by 2.5 deg from where J was trained: the trained J alone puts
+    tolerances of error on the other DOFs, J at the arm's pose none."""
+    J_tool = _jacobian(4)
+    model = SimpleNamespace(J=J_tool @ kuka_rate_matrix(TRAINING_POSE),
+                            f_d=np.linspace(200.0, 800.0, 8),
+                            training={"nominal_pose_mm_deg": TRAINING_POSE.tolist()})
+    target = add_correction(TRAINING_POSE, [8.0, -6.0, 5.0, 2.5, -2.5, 2.5])
+    arm = add_correction(target, [4.0, 3.0, -5.0, 1.0, 0.8, -1.2])
+    f = model.f_d - J_tool @ _tool_motion(arm, target)
+    truth = pose_difference_mm_rad(arm, target)
+    errors = {}
+    for tool_frame in (True, False):
+        servo = ServoController(model, ServoConfig(tool_frame=tool_frame))
+        assert servo.tool_frame is tool_frame
+        out = servo.step(1, f, arm, arm)
+        errors[tool_frame] = np.abs(out.dx_est_mm_rad - truth) / TOL
+    assert errors[True].max() < 1e-3
+    assert errors[False].max() > 1.0
+
+
+def test_tool_frame_needs_a_training_pose_away_from_gimbal_lock():
+    J = _jacobian()
+    assert not ServoController(_model(J)).tool_frame  # no training pose: the trained J
+    assert ServoController(_model(J), training_pose_mm_deg=TRAINING_POSE).tool_frame
+    with pytest.raises(ValueError, match=r"B = \+-90"):
+        ServoController(_model(J), training_pose_mm_deg=[0, 0, 0, 0, 90.0, 0])
+    with pytest.raises(ConfigError, match=r"tool_frame .*true or false"):
+        ServoConfig(tool_frame=1)
+    with pytest.raises(ConfigError, match=r"coast_cycles .*>= 0"):
+        ServoConfig(coast_cycles=-1)
