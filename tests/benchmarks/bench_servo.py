@@ -41,7 +41,12 @@ RANDOM_VARIANTS = {
     "gm, a frame every cycle": {"estimator": "gm", "frame_every": 1},
     "gm, a frame every cycle, same-cycle answer (the paper's loop)":
         {"estimator": "gm", "frame_every": 1, "ahead": False},
-    "gm without the lag plan (servo.lag_plan = false: session 2's law)":
+    "gm with the trained J as it is and no coasting (servo.tool_frame = false, "
+    "coast_cycles = 0: the law before)":
+        {"estimator": "gm", "servo_config": ServoConfig(tool_frame=False, coast_cycles=0)},
+    "gm without coasting (servo.coast_cycles = 0)":
+        {"estimator": "gm", "servo_config": ServoConfig(coast_cycles=0)},
+    "gm without the lag plan (servo.lag_plan = false)":
         {"estimator": "gm", "servo_config": ServoConfig(lag_plan=False)},
     "gm, the arm's lag twice what the plan assumes (48 ms)":
         {"estimator": "gm", "krc_config": KrcConfig(lag_tau_s=0.048)},
@@ -50,8 +55,9 @@ RANDOM_VARIANTS = {
          "servo_config": ServoConfig(lag_plan=False)},
 }
 """The random trials: the estimators as the cell runs (a frame every camera.frame_every
-cycles, answering ahead), then gm with a frame every cycle, and gm as the paper's loop (each
-cycle from its own frames), on the same trainings."""
+cycles, answering ahead), then gm with a frame every cycle, gm as the paper's loop (each
+cycle from its own frames), gm with parts of the servo law switched off and with a slower
+arm, on the same trainings."""
 VOLUME_MM_RAD = np.array([10.0, 10.0, 10.0] + [math.radians(2.5)] * 3)
 
 
@@ -173,11 +179,20 @@ correction (3.9 mm, 0.29 deg per cycle): over these trials median {np.median(b):
 {b.max()}, and {int(np.sum(b > 8))} of {b.size} need more than 8. Without the lag plan
 (`servo.lag_plan = false`) the commanded pose gets to the target in that many cycles and the
 lagging arm needs about 8 more; with it the commanded pose leads the arm (past the target and
-back), which gets the arm there about 4 cycles sooner. What keeps the worst trials above 15
-cycles with a frame every 2nd cycle is the settling of the other DOFs: J is fitted at the
-nominal pose, so a 2.5 deg rotation shows up as an error of 1-3 tolerances on the others,
-which fresh frames only every 2nd cycle take a few cycles to settle (a frame every cycle:
-max 14).
+back), which gets the arm there about 4 cycles sooner. What kept the worst trials above 15
+cycles with a frame every 2nd cycle (the row "the law before") was the settling of the other
+DOFs once a turned DOF had arrived: the trained J is the Jacobian in KUKA coordinates at the
+training pose, and with the car body turned by up to 2.5 deg the Jacobian at the target
+differs by up to 4 % of a column (X, Y, Z are base-frame axes and A, B, C Euler angles, not
+the tool's own axes), which the solve took for 1-3 tolerances of error on the other DOFs
+that only showed, a frame every 2nd cycle, once the turned DOF had arrived.
+`servo.tool_frame` (the default) maps J to the arm's pose, J_tool M(RIst), exact at the
+target since the cameras ride on the tool (the row "without coasting" is that alone).
+`servo.coast_cycles` (default 2) goes on from the last usable frames' estimate when sparks
+on two corners leave too few rows, instead of holding with a setpoint that leads the arm
+past the target. The one trial left above 15 lost such a frame at cycle 11; the estimate
+error left during the approach is the projection's own curvature (a few tolerances at 2
+deg of rotation).
 
 Total benchmark time {time.perf_counter() - t_start:.0f} s.
 """
@@ -196,8 +211,14 @@ Notes:
 - Servo law beyond the paper (`common/control.py`): Smith-predictor lag compensation
   (e = J+ (f - f_d) + (RSol - RIst)), the lag plan (`common/arm_plan.py`: per DOF, the step
   whose rollout on the arm model brings the arm into the band soonest; the plain step inside
-  the band), a per-corner motion-consistency gate plus a GM solve over the 8 rows, and hold
-  when the rows left are ill-conditioned.
+  the band), J at the arm's pose (`servo.tool_frame`: J_tool M(RIst) with the training pose
+  from `model.training["nominal_pose_mm_deg"]`), a per-corner motion-consistency gate plus
+  a GM solve over the 8 rows, and, when the rows left are ill-conditioned, coasting on the
+  last usable frames for `servo.coast_cycles` cycles, then hold.
+- Tried and backed out: an online Broyden (rank-1 secant) correction of J from the arm's
+  measured motion between frames moved J *away* from the Jacobian at the target (the secant
+  along the approach is not the target's) and gave 37 instead of 39 of 46 within 15 cycles;
+  a curvature (second-order) pose estimate, in an earlier session, 18 -> 19 of 23.
 - Not explained yet: with a frame every cycle the worst steady RMS of the converged trials is
   0.25 mm / 0.00033 rad, from one trial that converged and was later pulled off (the same
   with and without the lag plan: 0.27 mm before it); the cell's default, a frame every 2nd
