@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.control import ServoConfig, ServoController
+from common.control import TRAINING_POSE_KEY, ServoConfig, ServoController
 from common.jacobian import JacobianModel, ModelRejected, build_model
 from common.pose import add_correction
 from common.training import Sample, Trainer, TrainingPlan
@@ -207,8 +207,8 @@ class FusionCore:
         try:
             model = build_model(trainer.samples_by_dof(), task=self.task, sigma=self.sigma_px2,
                                 method=self.estimator, f_d=trainer.f_d_px,
-                                training=_training_summary(self.plan), recording=recording,
-                                created=created)
+                                training=_training_summary(self.plan, trainer),
+                                recording=recording, created=created)
         except ModelRejected as exc:
             return TrainingOutcome(False, str(exc), exc.model, n)
         except ValueError as exc:  # e.g. no valid frame at the nominal pose: f_d unknown
@@ -240,11 +240,17 @@ def _residual(f: np.ndarray, model: JacobianModel | None) -> float:
     return float(np.linalg.norm(f[ok] - model.f_d[ok])) if ok.any() else float("nan")
 
 
-def _training_summary(plan: TrainingPlan) -> dict:
-    """The ``training`` block of the model file: ranges, steps and frames per pose."""
-    return {"dofs": list(plan.dofs), "span_mm_deg": list(plan.span_mm_deg),
-            "step_mm_deg": list(plan.step_mm_deg), "frames_per_pose": plan.frames_per_pose,
-            "fd_frames": plan.fd_frames}
+def _training_summary(plan: TrainingPlan, trainer: Trainer) -> dict:
+    """The ``training`` block of the model file: ranges, steps, frames per pose and the pose
+    trained at (``TRAINING_POSE_KEY``: the servo maps J to the arm's pose from it,
+    ``servo.tool_frame``)."""
+    summary: dict = {"dofs": list(plan.dofs), "span_mm_deg": list(plan.span_mm_deg),
+                     "step_mm_deg": list(plan.step_mm_deg),
+                     "frames_per_pose": plan.frames_per_pose, "fd_frames": plan.fd_frames}
+    pose = trainer.nominal_pose_mm_deg
+    if pose is not None:
+        summary[TRAINING_POSE_KEY] = [float(v) for v in pose]
+    return summary
 
 
 @dataclass

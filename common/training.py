@@ -213,6 +213,12 @@ class Trainer:
         return self._failed
 
     @property
+    def nominal_pose_mm_deg(self) -> np.ndarray | None:
+        """The pose trained at (RSol at the first step, KUKA X, Y, Z mm, A, B, C deg), a copy;
+        None before the first step."""
+        return None if self._nominal is None else self._nominal.copy()
+
+    @property
     def f_d_px(self) -> np.ndarray | None:
         """The nominal features (8,) px: per-feature median over the ``fd_frames`` frames
         at the start and, once training is done, also over every sample at r = 0 (the

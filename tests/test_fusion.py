@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from common.control import ServoConfig
+from common.control import TRAINING_POSE_KEY, ServoConfig
 from common.fusion import CameraWatchdog, FusionCore, StateFilter
 from common.sim import SimCell
 from common.training import TrainingPlan
@@ -94,6 +94,8 @@ def test_training_runs_through_its_plan_and_a_failed_fit_keeps_the_previous_mode
     outcome = core.finish_training()
     assert not outcome.ok and core.model is model and core.mode == "idle"
     assert core.counters.trainings_failed == 1
+    # the refused model still says where it was trained (the servo's tool-frame mapping)
+    assert outcome.model.training[TRAINING_POSE_KEY] == pytest.approx(list(POSE))
 
 
 @pytest.mark.parametrize("stream, accepted", [
