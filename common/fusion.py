@@ -99,7 +99,10 @@ class FusionCore:
         if name == "servo":
             if self.model is None:
                 return False, "no Jacobian model yet: run `ibvs train` first"
-            self._controller = ServoController(self.model, self.servo_config)
+            try:
+                self._controller = ServoController(self.model, self.servo_config)
+            except ValueError as exc:  # e.g. a model file's training pose at B = +-90 deg
+                return False, f"cannot servo with model {self.task!r}: {exc}"
         if name == "train":
             self._trainer = Trainer(self.plan)
         self.mode = name

@@ -119,3 +119,11 @@ def test_camera_watchdog_names_a_silent_camera_and_counts_restarts():
     assert w.silent() == (2,) and "camera-2" in w.describe()
     w.heard(2, 6, 0)  # restarted worker: seq from 0
     assert w.restarts == 1 and 2 not in w.silent()
+
+
+def test_a_model_whose_training_pose_is_unusable_is_refused_for_servoing():
+    model = _Model()
+    model.training = {TRAINING_POSE_KEY: [1500.0, 0.0, 1300.0, 0.0, 90.0, 0.0]}
+    core = _core(model)
+    ok, message = core.command("servo")
+    assert not ok and "B = +-90" in message and core.mode != "servo"
