@@ -242,9 +242,34 @@ def gm_weights(residual_px: np.ndarray, sigma_px2: float) -> np.ndarray:
     return sigma_px2**2 / (residual_px**2 + sigma_px2) ** 2
 
 
-def _gm_cost(J: np.ndarray, e_px: np.ndarray, dx: np.ndarray, sigma_px2: float) -> float:
-    g2 = (e_px - J @ dx) ** 2
-    return float(np.sum(g2 / (g2 + sigma_px2)))
+def _gm_costs(J: np.ndarray, e_px: np.ndarray, dx: np.ndarray, sigma_px2: float) -> np.ndarray:
+    """GM cost ``sum_i g_i^2 / (g_i^2 + sigma)``, ``g = e - J dx``, of each column of ``dx``
+    (6, k): (k,)."""
+    g2 = (e_px[:, None] - J @ dx) ** 2
+    return np.sum(g2 / (g2 + sigma_px2), axis=0)
+
+
+def _leave_one_out(J: np.ndarray, e_px: np.ndarray) -> np.ndarray:
+    """Least squares ``dx`` (6,) and each leave-one-row-out LS solution, as columns (6, 1 + r).
+
+    From the full solution by the hat matrix: ``dx_(-i) = dx - P J_i^T r_i / (1 - h_ii)``
+    with ``P = (J^T J)^-1``, ``r = e - J dx``, ``h_ii = J_i P J_i^T`` (one 6x6 inverse
+    instead of r + 1 solves). A row that the others cannot do without (``1 - h_ii`` ~ 0)
+    gets its own solve. Needs r > 6 rows of full rank."""
+    P = np.linalg.inv(J.T @ J)
+    dx = P @ (J.T @ e_px)
+    r = e_px - J @ dx
+    PJt = P @ J.T                                    # (6, r): column i is P J_i^T
+    h = np.einsum("ij,ji->i", J, PJt)
+    out = np.empty((J.shape[1], J.shape[0] + 1))
+    out[:, 0] = dx
+    free = 1.0 - h
+    ok = free > 1e-9
+    out[:, 1:][:, ok] = dx[:, None] - PJt[:, ok] * (r[ok] / free[ok])
+    for i in np.flatnonzero(~ok):
+        keep = np.arange(J.shape[0]) != i
+        out[:, 1 + i] = np.linalg.lstsq(J[keep], e_px[keep], rcond=None)[0]
+    return out
 
 
 def _robust_start(J: np.ndarray, e_px: np.ndarray, sigma_px2: float) -> np.ndarray:
@@ -252,13 +277,13 @@ def _robust_start(J: np.ndarray, e_px: np.ndarray, sigma_px2: float) -> np.ndarr
 
     With r rows and 6 unknowns there are r - 6 redundant rows; leaving each row out in turn
     (when r >= 7) finds the one wrong coordinate a plain LS start would spread over all."""
-    candidates = [np.linalg.lstsq(J, e_px, rcond=None)[0]]
-    if J.shape[0] > J.shape[1]:
-        for i in range(J.shape[0]):
-            keep = np.arange(J.shape[0]) != i
-            candidates.append(np.linalg.lstsq(J[keep], e_px[keep], rcond=None)[0])
-    costs = [_gm_cost(J, e_px, dx, sigma_px2) for dx in candidates]
-    return candidates[int(np.argmin(costs))]
+    if J.shape[0] <= J.shape[1]:
+        return np.linalg.lstsq(J, e_px, rcond=None)[0]
+    try:
+        candidates = _leave_one_out(J, e_px)
+    except np.linalg.LinAlgError:  # rank-deficient rows: plain least squares
+        return np.linalg.lstsq(J, e_px, rcond=None)[0]
+    return candidates[:, int(np.argmin(_gm_costs(J, e_px, candidates, sigma_px2)))]
 
 
 def robust_solve(J: np.ndarray, e_px: np.ndarray, sigma_px2: float,

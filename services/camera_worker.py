@@ -200,6 +200,7 @@ class CameraWorker:
         self.frames = 0
         self.failed_frames = 0
         self.filter = StateFilter()
+        self.frame_every = 1  # set by run() for --trigger cycle
         self._filter_lock = threading.Lock()
         self._warn = RateLimitedLog(log)
         self.publisher = bus.publisher(CameraCorner, realtime=True, camera=camera)
@@ -208,10 +209,11 @@ class CameraWorker:
             bus.subscribe(SimScene.KEY, SimScene, lambda m, _k: self.scenes.put(m))
 
     def _on_state(self, state: RobotState, _key: str) -> None:
-        """Zenoh thread: keep the state if it continues the adapter's stream."""
+        """Zenoh thread: keep the state if it continues the adapter's stream and is one the
+        frame loop works on (``frame_every``: the others would only wake it)."""
         with self._filter_lock:
             ok = self.filter.accept(state.ipoc, state.seq)
-        if ok:
+        if ok and state.ipoc % self.frame_every == 0:
             self.states.put(state)
 
     def _scene_is_new(self, scene: SimScene) -> bool:
@@ -258,6 +260,7 @@ class CameraWorker:
         ipoc it divides) or at ``fps`` (trigger rate)."""
         latest: RobotState | None = None
         period_s = 1.0 / fps
+        self.frame_every = frame_every if trigger == "cycle" else 1
         while not stop.is_set():
             state = self.states.take(0.1 if trigger == "cycle" else period_s)
             if isinstance(state, RobotState):

@@ -12,6 +12,7 @@ import pytest
 from common.control import (
     ServoConfig,
     ServoController,
+    _leave_one_out,
     clamp_step_mm_deg,
     kuka_rate_matrix,
     move_in_tool_frame,
@@ -214,6 +215,20 @@ def test_robust_solve_ignores_one_wrong_coordinate_even_without_history():
     assert w[5] < 1e-3 and np.all(np.delete(w, 5) > 0.99)
     ls = np.linalg.lstsq(J, e, rcond=None)[0]
     assert np.abs(ls - dx_true)[0] > 0.01  # plain LS would have been pulled off
+
+
+def test_leave_one_out_solutions_equal_the_solves_they_replace():
+    rng = np.random.default_rng(4)
+    J = _jacobian()[:7]  # 7 rows: each row left out leaves a square system
+    e = J @ np.array([1.0, 2.0, -1.0, 0.001, 0.002, -0.001]) + 0.1 * rng.standard_normal(7)
+    J_essential = np.vstack([J, np.zeros(6)])
+    J_essential[7, 0], J_essential[:7, 0] = 1.0, 0.0  # only row 7 sees x: it cannot go
+    for A, b in ((J, e), (J_essential, np.append(e, 0.5))):
+        got = _leave_one_out(A, b)
+        want = [np.linalg.lstsq(A, b, rcond=None)[0]]
+        want += [np.linalg.lstsq(np.delete(A, i, 0), np.delete(b, i), rcond=None)[0]
+                 for i in range(len(b))]
+        np.testing.assert_allclose(got, np.array(want).T, rtol=1e-9, atol=1e-9)
 
 
 def test_persistent_false_corner_is_rejected_until_gate_max_consecutive_then_trusted():
