@@ -55,8 +55,13 @@ class MountedCamera:
 
     def project_px(self, T_base_tool: np.ndarray, points_base: np.ndarray) -> np.ndarray:
         """Pixel coordinates (n, 2) of points (n, 3) given in BASE (mm), distortion applied."""
-        T_cam_base = invert(T_base_tool @ self.T_tool_cam)
-        p = np.asarray(points_base, dtype=float) @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
+        return self.project_from_px(invert(T_base_tool @ self.T_tool_cam), points_base)
+
+    def project_from_px(self, T_cam_frame: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (n, 2) of points (n, 3) given in a frame F (mm), with
+        ``T_cam_frame`` (4x4) the transform from F to the camera; distortion applied."""
+        T = T_cam_frame
+        p = np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
         if np.any(p[:, 2] <= 1.0):
             raise ValueError("a point is behind (or at) the camera; the pose is far off nominal")
         return distort_to_px(self.intrinsics, p[:, 0] / p[:, 2], p[:, 1] / p[:, 2])

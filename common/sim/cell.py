@@ -155,6 +155,8 @@ class SimCell:
         self._T_car_tool_nominal = invert(matrix_from_pose(self.config.nominal_car_pose_mm_deg)) \
             @ matrix_from_pose(self.config.nominal_tool_pose_mm_deg)
         self._maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._corner_points: dict[int, np.ndarray] = {}
+        self._car_matrix: tuple[tuple[float, ...], np.ndarray] | None = None
         self._noise: np.ndarray | None = None
 
     @classmethod
@@ -184,8 +186,13 @@ class SimCell:
         return self.config.polarity
 
     def _T_base_car(self, car_pose_mm_deg: Sequence[float] | None) -> np.ndarray:
+        """T_base_car of ``car_pose_mm_deg`` (default nominal); the last one is kept (a car
+        body stays put for thousands of frames). Callers must not modify it."""
         pose = self.nominal_car_pose_mm_deg if car_pose_mm_deg is None else car_pose_mm_deg
-        return matrix_from_pose(pose)
+        key = tuple(float(v) for v in pose)
+        if self._car_matrix is None or self._car_matrix[0] != key:
+            self._car_matrix = (key, matrix_from_pose(pose))
+        return self._car_matrix[1]
 
     def _tool(self, tool_pose_mm_deg: Sequence[float] | None) -> np.ndarray:
         if tool_pose_mm_deg is None:
@@ -260,6 +267,15 @@ class SimCell:
         bounds = np.array([max_offset_mm] * 3 + [max_angle_deg] * 3)
         return add_correction(self.nominal_car_pose_mm_deg, rng.uniform(-bounds, bounds))
 
+    def _corner_and_ends_car(self, camera: int) -> np.ndarray:
+        """Camera ``camera``'s corner and a point 10 mm along each of its edges, CAR (3, 3)."""
+        if camera not in self._corner_points:
+            g = self.config.geometry
+            corner = g.corner_points_car()[camera - 1]
+            self._corner_points[camera] = np.vstack(
+                [corner, corner + 10.0 * g.edge_directions_car(camera)])
+        return self._corner_points[camera]
+
     def _camera_maps(self, camera: int) -> tuple[np.ndarray, np.ndarray]:
         if camera not in self._maps:
             rays = undistortion_map(self.cameras[camera - 1].intrinsics)
@@ -279,13 +295,9 @@ class SimCell:
         """Everything :func:`common.sim.render.render_image` needs for one camera and pose."""
         cam = self.cameras[_check_camera(camera) - 1]
         T_base_tool = matrix_from_pose(self._tool(tool_pose_mm_deg))
-        T_base_car = self._T_base_car(car_pose)
-        T_cam_car = invert(T_base_tool @ cam.T_tool_cam) @ T_base_car
-        ray_from_plane = np.column_stack([T_cam_car[:3, 0], T_cam_car[:3, 1], T_cam_car[:3, 3]])
-        corner_car = self.config.geometry.corner_points_car()[camera - 1]
-        ends_car = corner_car + 10.0 * self.config.geometry.edge_directions_car(camera)
-        pts = np.vstack([corner_car, ends_car]) @ T_base_car[:3, :3].T + T_base_car[:3, 3]
-        px = cam.project_px(T_base_tool, pts)
+        T_cam_car = invert(T_base_tool @ cam.T_tool_cam) @ self._T_base_car(car_pose)
+        ray_from_plane = T_cam_car[:3, [0, 1, 3]]
+        px = cam.project_from_px(T_cam_car, self._corner_and_ends_car(camera))
         dirs = px[1:] - px[0]
         rays, gain = self._camera_maps(camera)
         return CameraView(plane_from_ray=np.linalg.inv(ray_from_plane), corner_px=px[0],
