@@ -102,6 +102,12 @@ class CameraConfig:
     trigger "cycle", a frame at every N-th robot state (ipoc divisible by N; 2 = 41.7 frames
     per second on the 12 ms cycle, half the vision CPU); the servo reuses the newest frames
     on the cycles between, so every service of a cell must read the same value.
+    ``max_jump_px_per_cycle``: a corner farther than this times the cycles since the last
+    frame from where the tracker expected it is refused ("jump": glare, a spark); it must
+    cover the servo's own largest motion, 3.9 mm and 0.29 deg per cycle, which move a
+    corner up to about 65 px (its image Jacobian: ~10 px/mm, ~5 px/mrad). At 25 px the
+    first frame of a 2.5 deg correction was refused on two cameras, and the servo held for
+    the ten frames the tracker needed to give up and search the whole frame.
     """
 
     trigger: str = "cycle"
@@ -112,6 +118,7 @@ class CameraConfig:
     nice: int = 10
     sched_idle: bool = False
     frame_every: int = 2
+    max_jump_px_per_cycle: float = 65.0
 
     def __post_init__(self) -> None:
         if self.trigger not in ("cycle", "rate"):
@@ -133,6 +140,9 @@ class CameraConfig:
                 or not 1 <= self.frame_every <= 10:
             raise ConfigError(f"camera.frame_every = {self.frame_every!r}: must be an "
                               "integer 1..10 (1 = a frame every robot cycle)")
+        if not 1.0 <= self.max_jump_px_per_cycle <= 500.0:
+            raise ConfigError(f"camera.max_jump_px_per_cycle = {self.max_jump_px_per_cycle!r}:"
+                              " must be in [1, 500] px")
 
 
 @dataclass(frozen=True)

@@ -167,7 +167,7 @@ def make_pipeline(cfg: CellConfig, camera: int, source_spec: str) -> CornerPipel
     else:
         source = open_source(source_spec)
     # the corner moves up to frame_every cycles' worth of the arm's step between frames
-    jump_px = TrackerParams.max_jump_px * cfg.camera.frame_every
+    jump_px = cfg.camera.max_jump_px_per_cycle * cfg.camera.frame_every
     params = TrackerParams(window_px=(cfg.camera.window_px, cfg.camera.window_px),
                            max_jump_px=jump_px,
                            extractor=ExtractorParams(polarity=cfg.camera.polarity))

@@ -140,3 +140,20 @@ def test_a_band_too_narrow_is_completed_and_gives_the_whole_images_corner(cfg):
     want = whole.tracker.update(grabbed.image, anchor - origin, origin_px=grabbed.origin_px)
     assert got.valid and (got.x, got.y) == (want.x, want.y)
     assert partial.tracker.n_completed == 1 and partial.tracker.fast_declined == {}
+
+
+@pytest.mark.parametrize("per_cycle, valid", [(65.0, True), (25.0, False)])
+def test_a_corner_moved_by_a_full_servo_step_is_tracked_not_taken_for_a_jump(cfg, per_cycle,
+                                                                            valid):
+    cfg = replace(cfg, camera=replace(cfg.camera, max_jump_px_per_cycle=per_cycle))
+    pipeline = make_pipeline(cfg, 3, "sim")
+    start = _nominal(cfg)
+    for i in range(2):
+        x0, y0, *_ = pipeline.process(2 * i, start)
+    # two cycles of the servo's largest x and y steps (3.9 mm) and c (0.29 deg): 63 px
+    x, y, ok, _q, reason = pipeline.process(4, start + np.array([7.8, 7.8, 0, 0, 0, 0.58]))
+    assert ok == valid
+    if valid:
+        assert 55.0 < np.hypot(x - x0, y - y0) < 75.0  # beyond the old 2 x 25 px
+    else:
+        assert reason == "jump"
