@@ -531,6 +531,13 @@ The bare Zenoh ping-pong (bench_bus's echo process, 64 B every 12 ms) runs in th
 Camera priority by revision (session 2): 8873dce, the camera processes under SCHED_IDLE;
 1a65bdf, only their frame loop under SCHED_IDLE; b00a809 on, nice 10 only (the default:
 `camera.nice`, `camera.sched_idle`).
+Session 4: from d39ee38 the simulated camera renders the tracker's band first (about a fifth
+of the window; bench_camera_frame), from 194ca10/d6344d0 the servo maps J to the arm's pose
+(`servo.tool_frame`, a little more servo CPU), from f9c3d26 its robust start is one 6x6
+inverse instead of nine solves, from ef40785 `camera.max_jump_px_per_cycle = 65`. In the
+window of the f9c3d26 rows, the code before the session (ddb67ac, run from a worktree with
+the same model, kept out of the table) gave normal 363 late and 1.39 cores, its cameras
+5.8-6.3 ms CPU per frame against 5.2-5.8 ms.
 
 {summary}
 
