@@ -328,16 +328,23 @@ class CameraWatchdog:
     _heard: set[int] = field(default_factory=set)
 
     def heard(self, camera: int, ipoc: int, seq: int) -> None:
-        """A corner (valid or not) came from ``camera``: it is alive."""
+        """A timely corner (valid or not) came from ``camera``: it is alive."""
+        self.sequence(camera, seq)
+        self.last_ipoc[camera] = max(ipoc, self.last_ipoc.get(camera, ipoc))
+        self.silent_cycles[camera] = 0
+        self._heard.add(camera)
+
+    def sequence(self, camera: int, seq: int) -> None:
+        """Any corner of ``camera``, timely or late: its publisher's ``seq`` going back is a
+        restarted worker, a skip is lost corners. Late ones count too: a restarted worker's
+        first frames are slow, and by its first timely corner its ``seq`` may have passed the
+        old process's last one."""
         last = self.last_seq.get(camera)
         if last is not None and seq <= last:
             self.restarts += 1
         elif last is not None and last + 1 < seq <= last + self.max_gap:
             self.seq_gaps += seq - last - 1
         self.last_seq[camera] = seq
-        self.last_ipoc[camera] = max(ipoc, self.last_ipoc.get(camera, ipoc))
-        self.silent_cycles[camera] = 0
-        self._heard.add(camera)
 
     def close(self) -> None:
         """A cycle was answered: +1 silent cycle for every camera not heard since the last."""

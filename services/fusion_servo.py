@@ -281,6 +281,8 @@ class FusionServo:
             return
         if newest is None or corner.ipoc > newest - CORNER_HEARD_CYCLES:
             self.watchdog.heard(corner.camera, corner.ipoc, corner.seq)  # late ones too
+        else:  # too old to say the camera is alive now, but its seq still counts
+            self.watchdog.sequence(corner.camera, corner.seq)
         if self.grouper.add(corner.camera, corner.ipoc, corner.x, corner.y, corner.valid,
                             corner.reason):
             self.arrived.setdefault(corner.ipoc, set()).add(corner.camera)

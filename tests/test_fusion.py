@@ -127,3 +127,13 @@ def test_a_model_whose_training_pose_is_unusable_is_refused_for_servoing():
     core = _core(model)
     ok, message = core.command("servo")
     assert not ok and "B = +-90" in message and core.mode != "servo"
+
+
+def test_a_restart_is_counted_even_when_the_new_workers_first_corners_come_late():
+    w = CameraWatchdog(silent_after=3)
+    for seq in range(5):  # the old worker ran briefly: seq 0..4
+        w.heard(2, seq, seq)
+    for seq in range(8):  # the new one: its first corners too late to count as heard
+        w.sequence(2, seq)
+    w.heard(2, 40, 8)  # its first timely corner is past the old worker's last seq
+    assert w.restarts == 1 and w.seq_gaps == 0
