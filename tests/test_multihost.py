@@ -433,7 +433,10 @@ def test_a_camera_host_cut_off_holds_the_servo_and_it_recovers(cell):
     # zero corrections while holding: the commanded pose stays (after the transport delay)
     rsols = np.array(d.call("rsols", since=cut["ipoc"] + 2, until=held["ipoc"])["rsols"])
     assert len(rsols) >= 2 and np.all(rsols == rsols[0]), "the robot moved while holding"
-    back = d.call("wait_mode", mode="servo", timeout_s=60.0, wait_s=70.0)
+    # the cut host's router may have its reconnects refused ("close ... in response to an
+    # OpenSyn") until the far side has dropped the old transport: under CPU load that was
+    # seen to take 75 s, so the bound is generous (the servo holds all the while)
+    back = d.call("wait_mode", mode="servo", timeout_s=150.0, wait_s=160.0)
     assert back["ok"], f"the servo did not resume when the link came back: {back}"
     d.call("wait_cycles", n=STAY_CYCLES + 30, wait_s=130.0)
     after = np.array(d.call("truth", since=back["ipoc"])["errors"])
