@@ -483,8 +483,13 @@ class FusionServo:
             self._finish_training()
 
     def _late_corners(self, group: GroupedFeatures) -> int:
-        """Cameras waited for whose corner of ``group`` had not come (late, not invalid)."""
-        return sum(group.missing.get(cam) == MISSING for cam in self.watchdog.awaited())
+        """Cameras waited for whose corner of ``group`` had not come (late, not invalid);
+        with no frames at all (``NO_FRAMES``: a cycle between frames with none in hand),
+        every camera waited for: such a cycle is no frame to train on."""
+        awaited = self.watchdog.awaited()
+        if group is NO_FRAMES:
+            return len(awaited)
+        return sum(group.missing.get(cam) == MISSING for cam in awaited)
 
     def _publish(self, out: CycleOutput) -> None:
         residual = out.residual_px if np.isfinite(out.residual_px) else float("nan")
