@@ -267,8 +267,7 @@ class Trainer:
              rsol_mm_deg: np.ndarray, take_frame: bool = True) -> TrainAction:
         """One robot cycle: features (8,) px (NaN where invalid) of the frames of cycle
         ``ipoc`` (a frame seen before is not taken twice), RIst and RSol (6,) mm/deg;
-        ``take_frame`` False: these features are no frame to take (corners still to come);
-        features all NaN (no corner from any camera) are never taken either.
+        ``take_frame`` False: these features are no frame to take (corners still to come).
 
         Moves toward the current stop by ``clamp(target - RSol)``; once RSol is there and
         ``|RSol - RIst| <= settle_tol`` for ``settle_cycles`` cycles, this cycle's features
@@ -295,7 +294,7 @@ class Trainer:
                                 "training.settle_timeout_cycles or settle_tol_mm/_deg")
                 return self._action(np.zeros(6), [], "failed")
             return self._action(np.zeros(6), [], "settle")
-        if not take_frame or not np.isfinite(f).any():  # no corner at all is no frame
+        if not take_frame:
             return self._action(np.zeros(6), [], "settle")
         return self._take_frame(int(ipoc), f, stop)
 

@@ -164,22 +164,3 @@ def test_a_frame_with_corners_still_to_come_is_not_taken():
     assert taken_on and all(taken_on)  # samples only from whole frames
     assert len(trainer.samples_by_dof()["x"][1]) == plan.frames_per_pose * 3
 
-
-def test_a_cycle_without_any_corner_is_not_taken_as_a_frame():
-    """Every other settled cycle has no corner at all (all NaN: a cycle between frames with
-    none in hand): no sample is all NaN, and the plan still completes."""
-    plan = TrainingPlan(dofs=("b",), span_mm_deg=(2, 2, 2, 1, 1, 1), fd_frames=2,
-                        frames_per_pose=2)
-    ctl = KrcController(KrcConfig())
-    trainer = Trainer(plan)
-    for k in range(5000):
-        state = ctl.start_cycle(k * 0.012)
-        f = F_D.copy() if k % 2 == 0 else np.full(8, np.nan)
-        act = trainer.step(state.ipoc, f, state.rist_mm_deg, state.rsol_mm_deg)
-        ctl.submit_correction(state.ipoc, act.rkorr_mm_deg, k * 0.012)
-        ctl.end_cycle(k * 0.012 + 0.011)
-        if act.done:
-            break
-    assert trainer.done and not trainer.failed
-    r, F = trainer.samples_by_dof()["b"]
-    assert len(r) == plan.frames_per_pose * 3 and np.isfinite(F).all()
