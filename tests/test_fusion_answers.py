@@ -205,3 +205,13 @@ def test_cameras_gone_hold_instead_of_servoing_on_ever_older_frames():
     feed_state(servo, state(12))
     feed_corners(servo, 12)  # all four again: the pipeline runs on them
     assert servo.core.calls[-1][:2] == (13, 12) and servo.last_frames[0].ipoc == 12
+
+
+def test_a_cycle_with_no_frames_in_hand_is_no_frame_to_train_on():
+    # frames every 2nd cycle and none in hand yet: the cycles are answered from NO_FRAMES,
+    # which must count every camera as late (training then takes no sample from them; in
+    # realtime the demo's b sweep once took nothing but such all-NaN cycles)
+    servo, _bus = make_servo(frame_every=2)
+    feed_state(servo, state(1))
+    assert servo.core.calls
+    assert servo.core.late[0] == 4
