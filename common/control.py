@@ -37,7 +37,7 @@ The correction is never NaN and is clamped per axis to ``max_step_mm`` / ``max_s
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -517,7 +517,7 @@ class ServoController:
         self._converged_run = 0
         self._last_ipoc: int | None = None
         self._commanded: dict[int, np.ndarray] = {}  # ipoc -> RSol after its step, mm/deg
-        self._last_estimate: tuple[np.ndarray, np.ndarray, int] | None = None  # dx, RIst, m
+        self._last_estimate: _Estimate | None = None  # the last usable frames' (coasting)
 
     def step(self, ipoc: int, features_px: np.ndarray, rist_mm_deg: np.ndarray,
              rsol_mm_deg: np.ndarray, frames_ipoc: int | None = None) -> ServoOutput:
@@ -546,7 +546,8 @@ class ServoController:
         if not (np.isfinite(rist).all() and np.isfinite(rsol).all()):
             return self._hold(ipoc, residual, valid, 0, "robot state (RIst/RSol) not finite")
         cfg = self.config
-        J = self._jacobian_at(rist)
+        M = None if self._J_tool is None else kuka_rate_matrix(rist)
+        J = self._J if M is None else self._J_tool @ M
         gated = self._gate.reject(J, f, valid, rist, cfg.gate_px,
                                   cfg.gate_max_consecutive, cfg.gate_motion_fraction)
         dx_lin, used, reason = self._estimate(J, f, valid & ~gated)
@@ -557,17 +558,16 @@ class ServoController:
         if reason:
             self._forget_gate_if_stuck(bool(gated.any()))
             last = self._last_estimate
-            if last is None or frames_ipoc - last[2] > cfg.coast_cycles:
+            if last is None or frames_ipoc - last.frames_ipoc > cfg.coast_cycles:
                 return self._hold(ipoc, residual, used, int(rejected.sum()), reason)
             self.counters.coasts += 1
-            return self._correct(ipoc, _Estimate(*last, rsol), residual, used,
+            return self._correct(ipoc, replace(last, rsol_mm_deg=rsol), residual, used,
                                  int(rejected.sum()), f"coasting on the frames of ipoc "
-                                 f"{last[2]}: {reason}")
+                                 f"{last.frames_ipoc}: {reason}")
         self._gated_holds = 0
-        dx = self._pose_error(dx_lin, rist)
-        self._last_estimate = (dx.copy(), rist.copy(), frames_ipoc)
-        return self._correct(ipoc, _Estimate(dx, rist, frames_ipoc, rsol), residual, used,
-                             int(rejected.sum()), "")
+        est = _Estimate(self._pose_error(dx_lin, rist, M), rist.copy(), frames_ipoc, rsol)
+        self._last_estimate = est
+        return self._correct(ipoc, est, residual, used, int(rejected.sum()), "")
 
     def _correct(self, ipoc: int, est: _Estimate, residual: float, used: np.ndarray,
                  rejected: int, reason: str) -> ServoOutput:
@@ -594,21 +594,18 @@ class ServoController:
         if self._gated_holds >= self.config.gate_hold_cycles:
             self._gate, self._gated_holds = _Gate.empty(), 0
 
-    def _jacobian_at(self, rist_mm_deg: np.ndarray) -> np.ndarray:
-        """J (8, 6) at the arm's pose: the trained J, or with the tool-frame model
-        ``J_tool M(RIst)`` (:func:`kuka_rate_matrix`; ``J_tool = J M(q_train)^-1``)."""
-        if self._J_tool is None:
-            return self._J
-        return self._J_tool @ kuka_rate_matrix(rist_mm_deg)
-
-    def _pose_error(self, dx_lin_mm_rad: np.ndarray, rist_mm_deg: np.ndarray) -> np.ndarray:
-        """``dx_est`` (6,) mm/rad: the linear solve as it is, or with the tool-frame model
-        RIst minus the target ``T(RIst) [Rot(w), v]``, ``[v; w] = -M(RIst) dx_lin`` (the
-        tool's own motion that brings the features to f_d), in KUKA coordinates."""
-        if self._J_tool is None:
+    @staticmethod
+    def _pose_error(dx_lin_mm_rad: np.ndarray, rist_mm_deg: np.ndarray,
+                    M: np.ndarray | None) -> np.ndarray:
+        """``dx_est`` (6,) mm/rad: the linear solve as it is (``M`` None: the trained J), or
+        with the tool-frame model (``J(RIst) = J_tool M``, ``M = M(RIst)``,
+        :func:`kuka_rate_matrix`) RIst minus the target ``T(RIst) [Rot(w), v]``,
+        ``[v; w] = -M dx_lin`` (the tool's own motion that brings the features to f_d), in
+        KUKA coordinates."""
+        if M is None:
             return dx_lin_mm_rad
-        motion = -kuka_rate_matrix(rist_mm_deg) @ dx_lin_mm_rad
-        return pose_difference_mm_rad(rist_mm_deg, move_in_tool_frame(rist_mm_deg, motion))
+        return pose_difference_mm_rad(rist_mm_deg, move_in_tool_frame(rist_mm_deg,
+                                                                      -M @ dx_lin_mm_rad))
 
     def _consistent(self, J: np.ndarray, f: np.ndarray, dx: np.ndarray) -> np.ndarray:
         """Features within ``gate_px`` of ``f_d + J dx`` (the pose the rows in use found):

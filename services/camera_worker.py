@@ -191,7 +191,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 class CameraWorker:
     """The service's wiring: robot states (and sim scenes) in, corners out."""
 
-    def __init__(self, bus: Bus, pipeline: CornerPipeline, camera: int) -> None:
+    def __init__(self, bus: Bus, pipeline: CornerPipeline, camera: int,
+                 frame_every: int = 1) -> None:
         self.bus, self.pipeline, self.camera = bus, pipeline, camera
         self.states = LatestSlot(in_order=_is_lockstep)
         self.scenes = LatestSlot()
@@ -200,7 +201,7 @@ class CameraWorker:
         self.frames = 0
         self.failed_frames = 0
         self.filter = StateFilter()
-        self.frame_every = 1  # set by run() for --trigger cycle
+        self.frame_every = frame_every  # with --trigger cycle: frame only these ipocs
         self._filter_lock = threading.Lock()
         self._warn = RateLimitedLog(log)
         self.publisher = bus.publisher(CameraCorner, realtime=True, camera=camera)
@@ -254,20 +255,17 @@ class CameraWorker:
                                         valid=valid, quality=quality, reason=reason))
         self.frames += 1
 
-    def run(self, stop: threading.Event, trigger: str, fps: float, frame_every: int = 1
-            ) -> None:
+    def run(self, stop: threading.Event, trigger: str, fps: float) -> None:
         """Until ``stop``: per ``frame_every``-th robot state (trigger cycle: those whose
-        ipoc it divides) or at ``fps`` (trigger rate)."""
+        ipoc it divides) or at ``fps`` (trigger rate: the newest state)."""
         latest: RobotState | None = None
         period_s = 1.0 / fps
-        self.frame_every = frame_every if trigger == "cycle" else 1
         while not stop.is_set():
             state = self.states.take(0.1 if trigger == "cycle" else period_s)
             if isinstance(state, RobotState):
                 latest = state
-                if trigger == "cycle":
-                    if state.ipoc % frame_every == 0:
-                        self.step(state)
+                if trigger == "cycle":  # only the states it frames are queued (_on_state)
+                    self.step(state)
                     continue
             if trigger == "rate" and latest is not None:
                 self.step(latest)
@@ -285,12 +283,13 @@ def run(args: argparse.Namespace) -> int:
     fps = args.fps or cfg.camera.fps
     stop = install_signal_handlers()
     with Bus(args.cell, f"camera-{args.camera}", bus_config_from_args(args)) as bus:
-        worker = CameraWorker(bus, pipeline, args.camera)
+        worker = CameraWorker(bus, pipeline, args.camera,
+                              cfg.camera.frame_every if trigger == "cycle" else 1)
         log.info("camera %d: %s source, trigger %s%s", args.camera, args.source, trigger,
                  f" (every {cfg.camera.frame_every} cycles)" if trigger == "cycle" else "")
         if cfg.camera.sched_idle:
             idle_priority_for_frames()
-        worker.run(stop, trigger, fps, cfg.camera.frame_every)
+        worker.run(stop, trigger, fps)
         log.info("camera %d: %d frames (%d failed), %d robot states skipped, %d refused",
                  args.camera, worker.frames, worker.failed_frames, worker.states.overwritten,
                  worker.filter.refused)

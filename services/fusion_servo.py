@@ -165,7 +165,8 @@ class _Cycle:
 
 
 NO_FRAMES = GroupedFeatures(ipoc=0, features_px=np.full(8, np.nan),
-                            missing={c: "no frame yet" for c in (1, 2, 3, 4)})
+                            missing={c: MISSING for c in (1, 2, 3, 4)})
+"""A cycle with no frames in hand: every corner still to come (so training never takes it)."""
 
 
 class FusionServo:
@@ -483,13 +484,9 @@ class FusionServo:
             self._finish_training()
 
     def _late_corners(self, group: GroupedFeatures) -> int:
-        """Cameras waited for whose corner of ``group`` had not come (late, not invalid);
-        with no frames at all (``NO_FRAMES``: a cycle between frames with none in hand),
-        every camera waited for: such a cycle is no frame to train on."""
-        awaited = self.watchdog.awaited()
-        if group is NO_FRAMES:
-            return len(awaited)
-        return sum(group.missing.get(cam) == MISSING for cam in awaited)
+        """Cameras waited for whose corner of ``group`` had not come (late, not invalid;
+        all of them for ``NO_FRAMES``)."""
+        return sum(group.missing.get(cam) == MISSING for cam in self.watchdog.awaited())
 
     def _publish(self, out: CycleOutput) -> None:
         residual = out.residual_px if np.isfinite(out.residual_px) else float("nan")

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from common.control import (
+    TRAINING_POSE_KEY,
     ServoConfig,
     ServoController,
     _leave_one_out,
@@ -407,7 +408,7 @@ def test_tool_frame_estimate_is_exact_where_the_trained_j_sees_cross_coupling():
     J_tool = _jacobian(4)
     model = SimpleNamespace(J=J_tool @ kuka_rate_matrix(TRAINING_POSE),
                             f_d=np.linspace(200.0, 800.0, 8),
-                            training={"nominal_pose_mm_deg": TRAINING_POSE.tolist()})
+                            training={TRAINING_POSE_KEY: TRAINING_POSE.tolist()})
     target = add_correction(TRAINING_POSE, [8.0, -6.0, 5.0, 2.5, -2.5, 2.5])
     arm = add_correction(target, [4.0, 3.0, -5.0, 1.0, 0.8, -1.2])
     f = model.f_d - J_tool @ _tool_motion(arm, target)

@@ -149,13 +149,14 @@ def test_a_frame_with_corners_still_to_come_is_not_taken():
     plan = TrainingPlan(dofs=("x",), span_mm_deg=(2, 4, 4, 1, 1, 1), fd_frames=2,
                         frames_per_pose=2)
     ctl = KrcController(KrcConfig())
-    trainer, taken_on, refused_on = Trainer(plan), [], []
+    trainer, taken_on = Trainer(plan), []
     for k in range(5000):
         state = ctl.start_cycle(k * 0.012)
         whole = k % 2 == 0
         act = trainer.step(state.ipoc, F_D.copy(), state.rist_mm_deg, state.rsol_mm_deg,
                            take_frame=whole)
-        (taken_on if act.samples else refused_on).append(whole)
+        if act.samples:
+            taken_on.append(whole)
         ctl.submit_correction(state.ipoc, act.rkorr_mm_deg, k * 0.012)
         ctl.end_cycle(k * 0.012 + 0.011)
         if act.done:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.pose import invert
+from common.pose import invert, transform_points
 
 
 @dataclass(frozen=True)
@@ -60,8 +60,7 @@ class MountedCamera:
     def project_from_px(self, T_cam_frame: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Pixel coordinates (n, 2) of points (n, 3) given in a frame F (mm), with
         ``T_cam_frame`` (4x4) the transform from F to the camera; distortion applied."""
-        T = T_cam_frame
-        p = np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
+        p = transform_points(T_cam_frame, points)
         if np.any(p[:, 2] <= 1.0):
             raise ValueError("a point is behind (or at) the camera; the pose is far off nominal")
         return distort_to_px(self.intrinsics, p[:, 0] / p[:, 2], p[:, 1] / p[:, 2])
