@@ -7,6 +7,7 @@ import pytest
 
 from common.sim import KINDS, SimCell, SimCellConfig, sample_disturbance
 from common.sim.camera import Intrinsics
+from common.sim.disturb import Lamp
 from common.vision import CornerTracker, ExtractorParams, TrackerParams, extract_corner
 from common.vision.calibrate import calibrate_lens
 
@@ -186,3 +187,28 @@ def test_tracker_on_window_crops_centres_the_lens_on_the_camera_frame():
     # a lens centred on the crop instead of the frame gives ~0.12 px here
     assert rms["origin"] < 0.05 and rms["origin"] < rms["straight"], rms
     assert abs(rms["no origin"] - rms["straight"]) < 0.01, rms
+
+
+def _tracked_after(cell, camera, disturbances, params):
+    """The tracker's result on a disturbed frame after 12 clean frames at the same pose (the
+    fast path re-measures the edges), and the frame."""
+    tr = CornerTracker(TrackerParams(extractor=params))
+    for k in range(12):
+        tr.update(cell.render(camera=camera, rng=np.random.default_rng(k)).image)
+    frame = cell.render(camera=camera, rng=np.random.default_rng(99), disturbances=disturbances)
+    return tr.update(frame.image), frame
+
+
+def test_a_lamp_halo_that_clips_the_bright_side_does_not_move_the_corner():
+    # A lamp's soft halo (no glare disc) lifting the opening's bright rim to 255 near one
+    # edge: the clipped profiles' steps are lopsided. Kept (saturation test off) they moved
+    # the corner by ~0.6 px; dropped, the corner stays on the truth or is reported invalid.
+    cell = SimCell.default(polarity="dark")
+    halo = Lamp(center_px=(55.7, 14.1), semi_axes_px=(10.0, 6.0), angle_rad=0.0, peak=0.0,
+                halo_sigma_px=47.4, halo_peak=128.2)
+    params = ExtractorParams(polarity="dark")
+    res, frame = _tracked_after(cell, 1, (halo,), params)
+    assert int(frame.image.max()) == 255
+    assert not res.valid or np.hypot(*(res.corner_px - frame.corner_px)) < 0.15
+    blind, _ = _tracked_after(cell, 1, (halo,), replace(params, saturation_grey=256.0))
+    assert blind.valid and np.hypot(*(blind.corner_px - frame.corner_px)) > 0.3

@@ -39,6 +39,7 @@ from common.vision.edges import EdgePoints, Line, detect_lines, edge_points
 from common.vision.lens import LensStats, RadialLens, edge_normal_equations, long_edge_equations
 from common.vision.subpixel import (
     GUARD_SAMPLES,
+    SATURATION_GREY,
     EdgeSamples,
     intersect_lines,
     median_1d,
@@ -57,6 +58,8 @@ class ExtractorParams:
 
     ``polarity``: "dark" if the wedge of the corner (the opening) is darker than its
     surroundings, "bright" if brighter, "any" to accept either.
+    ``saturation_grey``: an edge profile reaching this grey level (or 0) was clipped by the
+    sensor and is not used (:func:`common.vision.subpixel.sample_edge`); 256 turns that off.
 
     ``lens_k``: the lens's radial distortion as the dimensionless division-model coefficient
     about the image centre (:class:`common.vision.lens.RadialLens`; < 0 for barrel distortion,
@@ -91,6 +94,7 @@ class ExtractorParams:
     max_ray_px: float = 240.0
     tip_margin_px: float = 4.0
     min_contrast: float = 12.0
+    saturation_grey: float = SATURATION_GREY
     min_edge_samples: int = 15
     full_frame_scale: int = 4
     refine_window_px: int = 320
@@ -106,7 +110,7 @@ class ExtractorParams:
             raise ValueError(f"edge_model must be 'line' or 'quadratic', got {self.edge_model!r}")
         positive = ("smooth_sigma_px", "canny_low", "canny_high", "theta_step_deg",
                     "rho_step_px", "inlier_px", "profile_half_width_px", "max_ray_px",
-                    "min_contrast", "lens_edge_px", "lens_max_stderr")
+                    "min_contrast", "lens_edge_px", "lens_max_stderr", "saturation_grey")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"ExtractorParams.{name} must be > 0, got {getattr(self, name)}")
@@ -356,7 +360,7 @@ def _fit_ray(img: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray, normal: n
     """Sub-pixel samples at ``t_px`` along one ray (the rounded tip left out if ``find_tip``);
     None if fewer than ``min_edge_samples`` remain."""
     s = sample_edge(img, corner, ray_dir, normal, t_px, half_width_px=p.profile_half_width_px,
-                    step_px=1.0, min_contrast=p.min_contrast)
+                    step_px=1.0, min_contrast=p.min_contrast, saturation_grey=p.saturation_grey)
     if find_tip and len(s.t_px) >= p.min_edge_samples:
         keep = s.t_px >= _tip_start_px(s, float(t_px[0]), p)
         s = EdgeSamples(s.xy[keep], s.t_px[keep], s.contrast[keep])
@@ -569,7 +573,7 @@ def frame_lens_equations(image_f32: np.ndarray, fit: CornerFit, lens: RadialLens
         image_f32, fit.corner, fit.directions, fit.normals,
         (fit.t_range_px[0][0], fit.t_range_px[1][0]), lens,
         half_width_px=p.profile_half_width_px, min_contrast=p.min_contrast,
-        min_samples=p.min_edge_samples,
+        saturation_grey=p.saturation_grey, min_samples=p.min_edge_samples,
         max_edge_px=p.lens_edge_px if max_edge_px is None else max_edge_px))
 
 

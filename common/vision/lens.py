@@ -39,7 +39,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from common.vision.subpixel import GUARD_SAMPLES, ray_samples_inside, robust_line_fit, sample_edge
+from common.vision.subpixel import (
+    GUARD_SAMPLES,
+    SATURATION_GREY,
+    ray_samples_inside,
+    robust_line_fit,
+    sample_edge,
+)
 
 MIN_EDGE_PX = 200.0  # long-edge equations: shorter edges carry too little curvature to count
 SIGMA_FLOOR_PX = 0.02  # smallest noise scale an edge's equations are weighted with
@@ -166,7 +172,8 @@ def long_edge_equations(image_f32: np.ndarray, corner_px: np.ndarray,
                         directions: tuple[np.ndarray, np.ndarray],
                         normals: tuple[np.ndarray, np.ndarray], t_start_px: tuple[float, float],
                         lens: RadialLens, *, half_width_px: float, min_contrast: float,
-                        min_samples: int, max_edge_px: float) -> list[tuple[float, float]]:
+                        min_samples: int, max_edge_px: float,
+                        saturation_grey: float = SATURATION_GREY) -> list[tuple[float, float]]:
     """Plumb-line ``(N, D)`` of the two edges of a corner (``corner_px`` (2,), unit ray
     ``directions`` and dark -> bright ``normals``, full-image px), each sampled from
     ``t_start_px`` (the end of the rounded tip) to ``max_edge_px`` along its ray, as far as
@@ -179,7 +186,7 @@ def long_edge_equations(image_f32: np.ndarray, corner_px: np.ndarray,
     for d, n, t0 in zip(directions, normals, t_start_px, strict=True):
         t = ray_samples_inside(corner_px, d, n, (t0, max_edge_px), (w, h), reach)
         s = sample_edge(image_f32, corner_px, d, n, t, half_width_px=half_width_px,
-                        step_px=1.0, min_contrast=min_contrast)
+                        step_px=1.0, min_contrast=min_contrast, saturation_grey=saturation_grey)
         if len(s.t_px) < min_samples or np.ptp(s.t_px) < MIN_EDGE_PX:
             continue
         line = robust_line_fit(lens.undistort(s.xy), iterations=3)

@@ -25,6 +25,7 @@ from common.vision.edges import fit_line_tls
 
 _PLATEAU = 3  # samples averaged at each end of a profile for p_lo and p_hi
 GUARD_SAMPLES = 3  # extra samples beyond each end, only checked for other structure
+SATURATION_GREY = 250.0  # a profile reaching this grey level is clipped by the sensor
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,8 @@ def _running_mean(v: np.ndarray, n: int) -> np.ndarray:
 def sample_edge(image_f32: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray,
                 normal: np.ndarray, t_px: np.ndarray, *, half_width_px: float,
                 step_px: float, min_contrast: float, plateau_run: int = 9,
-                max_overshoot: float = 0.12) -> EdgeSamples:
+                max_overshoot: float = 0.12,
+                saturation_grey: float = SATURATION_GREY) -> EdgeSamples:
     """Sub-pixel edge points on the ray ``corner + t ray_dir`` (see the module docstring).
 
     ``image_f32`` (H, W) float32; ``p_lo``, ``p_hi`` are running means over ``plateau_run``
@@ -67,7 +69,10 @@ def sample_edge(image_f32: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray,
     leaves the image, whose step is below ``min_contrast`` grey levels or has the wrong sign, or
     whose normalised profile leaves ``[-max_overshoot, 1 + max_overshoot]`` (another edge, a
     reflection or a spark in it) are dropped; that test also covers ``GUARD_SAMPLES`` beyond
-    each end (a highlight just outside the profile would bias its plateau unseen).
+    each end (a highlight just outside the profile would bias its plateau unseen). So are
+    profiles with a sample at or above ``saturation_grey`` (or at 0): the sensor clipped them,
+    the step is no longer symmetric and ``s_e`` moves towards the unclipped side (a lamp's halo
+    lifting the bright side to 255 moved edges by up to 0.6 px and the corner with them).
     """
     if len(t_px) == 0:
         return EdgeSamples(np.zeros((0, 2)), np.zeros(0), np.zeros(0))
@@ -87,6 +92,7 @@ def sample_edge(image_f32: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray,
     hi = _running_mean(prof[:, -g - _PLATEAU:-g].mean(axis=1), plateau_run)
     contrast = hi - lo
     ok = inside & (contrast >= min_contrast)
+    ok &= (prof.max(axis=1) < saturation_grey) & (prof.min(axis=1) > 0.0)
     u = (prof - lo[:, None]) / np.where(ok, contrast, 1.0)[:, None]
     ok &= (u.min(axis=1) > -max_overshoot) & (u.max(axis=1) < 1.0 + max_overshoot)
     core = u[:, g:-g]
