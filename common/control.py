@@ -297,11 +297,15 @@ def robust_solve(J: np.ndarray, e_px: np.ndarray, sigma_px2: float,
     dx = _robust_start(J, e_px, sigma_px2)
     w = gm_weights(e_px - J @ dx, sigma_px2)
     for _ in range(iterations):
-        sw = np.sqrt(w)
-        new = np.linalg.lstsq(J * sw[:, None], e_px * sw, rcond=None)[0]
-        done = np.allclose(new, dx, rtol=0.0, atol=1e-12)
+        Jw = J.T * w  # the weighted normal equations J^T W J dx = J^T W e (6x6)
+        try:
+            new = np.linalg.solve(Jw @ J, Jw @ e_px)
+        except np.linalg.LinAlgError:  # rank-deficient rows: the minimum-norm solution
+            sw = np.sqrt(w)
+            new = np.linalg.lstsq(J * sw[:, None], e_px * sw, rcond=None)[0]
+        step = float(np.max(np.abs(new - dx)))
         dx, w = new, gm_weights(e_px - J @ new, sigma_px2)
-        if done:
+        if step <= 1e-12:
             break
     return dx, w
 
