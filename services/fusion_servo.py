@@ -102,6 +102,12 @@ newest frames that all came (their late group completes them later). Measured ag
 1 ms (docs/BENCHMARKS.md, cell load rt50-budget*): waiting only sent the answer later (p99 4.9
 ms), and it held no less often (1,076 holds in 10,000 with 2 ms, 562 at once)."""
 SAME_CYCLE_BUDGET_MS = 6.0
+AHEAD_LEAD_MS = 2.0
+"""Ahead, in realtime: a cycle whose frames are not all in this long before its state is due
+(one robot cycle after the state before it arrived) goes out then from the newest frames that
+all came, so that its correction is there when its state goes out. Waiting for the state
+(0) sent those answers a servo step (1-3 ms) after it: the tail of the state -> correction
+latency (docs/BENCHMARKS.md, cell load)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -120,6 +126,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "latest (ahead: from the newest frames that all came; default "
                              f"{AHEAD_BUDGET_MS:g} ms, at once; same-cycle: with the corners "
                              f"that came, default {SAME_CYCLE_BUDGET_MS:g} ms)")
+    parser.add_argument("--answer-lead-ms", type=float, default=AHEAD_LEAD_MS,
+                        help="ahead, realtime: a cycle whose frames are not all in this long "
+                             "before its state is due (one robot cycle after the state before "
+                             "it) goes out then from the newest frames that all came "
+                             f"(default {AHEAD_LEAD_MS:g} ms; 0: when its state arrives)")
     add_rt_priority_argument(parser, "the servo loop")
     parser.add_argument("--lockstep-wait-s", type=float, default=2.0,
                         help="lockstep: wait this long for a cycle's four corners")
@@ -154,8 +165,9 @@ class _Cycle:
     state of ``ipoc - 1`` when answering ahead, of ``ipoc`` itself otherwise) and the
     features of the frames taken at ``frames`` (RIst then): ``group`` when they are
     already in hand (the newest frames, reused on a cycle without a frame), else the
-    group of ``frames.ipoc``, once its corners are in. ``deadline`` (monotonic s) is
-    infinite until the answered cycle's own state arrived (realtime)."""
+    group of ``frames.ipoc``, once its corners are in. ``deadline`` (monotonic s): in
+    realtime ahead, ``--answer-lead-ms`` before the answered cycle's state is due (infinite
+    with a lead of 0, until that state arrived); in lockstep, the lockstep wait."""
 
     ipoc: int
     state: RobotState
@@ -174,9 +186,12 @@ class FusionServo:
 
     def __init__(self, bus: Bus, core: FusionCore, model_path: Path, *, budget_s: float,
                  lockstep_wait_s: float, recording: str | None, silent_after: int = 5,
-                 answer: str = "ahead", frame_every: int = 1) -> None:
+                 answer: str = "ahead", frame_every: int = 1,
+                 answer_by_s: float | None = None) -> None:
         self.bus, self.core, self.model_path = bus, core, model_path
         self.ahead, self.frame_every = answer == "ahead", frame_every
+        self.answer_by_s = answer_by_s  # realtime ahead: after the state before (None: never)
+        self.state_arrival: tuple[int, float] = (-1, 0.0)  # (ipoc, monotonic s) of the newest
         self.last_frames: tuple[RobotState, GroupedFeatures] | None = None
         self.late_frames: RobotState | None = None  # ahead: frames answered without, open
         self.following: RobotState | None = None  # ahead: the state after self.cycle's
@@ -315,6 +330,7 @@ class FusionServo:
 
     def _new_state(self, state: RobotState) -> None:
         """A state of the adapter's stream came: it sets a deadline or opens a cycle."""
+        self.state_arrival = (state.ipoc, time.monotonic())
         if self.ahead:
             self._new_state_ahead(state)
             return
@@ -401,9 +417,15 @@ class FusionServo:
         return True
 
     def _open_after(self, state: RobotState) -> None:
-        """Ahead: the next correction to send is for the cycle after ``state``'s."""
-        deadline = (time.monotonic() + self._wait_s(state) if state.mode == "lockstep"
-                    else float("inf"))
+        """Ahead: the next correction to send is for the cycle after ``state``'s, due
+        ``answer_by_s`` after ``state`` arrived in realtime (the lead before the next state)."""
+        if state.mode == "lockstep":
+            deadline = time.monotonic() + self._wait_s(state)
+        elif self.answer_by_s is None or not self.frames_flowing:
+            deadline = float("inf")
+        else:
+            ipoc, arrived = self.state_arrival
+            deadline = (arrived if ipoc == state.ipoc else time.monotonic()) + self.answer_by_s
         self.cycle, self.following = self._cycle_for(state.ipoc + 1, state, deadline), None
 
     def _maybe_answer(self) -> None:
@@ -537,6 +559,15 @@ class FusionServo:
         return str(self.model_path), text, message
 
 
+def answer_by_s(cycle_s: float, lead_ms: float) -> float | None:
+    """When, after a state arrived, the next cycle's answer is due in realtime ahead: one
+    robot cycle less ``lead_ms`` (None for a lead of 0: when the next state arrives)."""
+    if not 0.0 <= lead_ms < 1000.0 * cycle_s:
+        raise UserError(f"--answer-lead-ms {lead_ms:g}: must be at least 0 and less than the "
+                        f"robot cycle ({1000.0 * cycle_s:g} ms)")
+    return None if lead_ms == 0 else cycle_s - lead_ms / 1000.0
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the fusion-servo until SIGINT/SIGTERM."""
     setup_logging(args.log_level)
@@ -544,6 +575,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--silent-after {args.silent_after}: must be at least 1 cycle")
     check_rt_priority(args.rt_priority)
     cfg = load_cell_config(args.config)
+    by_s = answer_by_s(cfg.robot.cycle_s, args.answer_lead_ms)
     model_path = model_path_for(cfg, args.model)
     try:
         core = make_core(cfg, model_path, args.estimator)
@@ -557,7 +589,8 @@ def run(args: argparse.Namespace) -> int:
         service = FusionServo(bus, core, model_path, budget_s=budget_ms / 1000.0,
                               lockstep_wait_s=args.lockstep_wait_s, recording=args.recording,
                               silent_after=args.silent_after, answer=args.answer,
-                              frame_every=cfg.camera.frame_every)
+                              frame_every=cfg.camera.frame_every,
+                              answer_by_s=by_s)
         log.info("fusion-servo: task %s, model %s", cfg.task.name,
                  model_path if core.model else "none yet (train first)")
         set_realtime_priority(args.rt_priority)  # this thread runs the loop

@@ -5,12 +5,14 @@ cycles without one (camera.frame_every), the start of the pipeline, and the answ
 import time
 
 import numpy as np
+import pytest
 
 from common.config import CellConfig
+from common.errors import UserError
 from common.fusion import CameraWatchdog, FusionCore
 from common.messages import CameraCorner, RobotCorrection, RobotState
 from common.pose import add_correction
-from services.fusion_servo import STARTUP_WAIT_S, FusionServo
+from services.fusion_servo import STARTUP_WAIT_S, FusionServo, answer_by_s
 from tests.standin_bus import StandInBus
 
 POSE = (1500.0, 0.0, 1300.0, 0.0, 0.0, 180.0)
@@ -35,13 +37,14 @@ class RecordingCore(FusionCore):
                              robot_running, frames_ipoc, late_corners)
 
 
-def make_servo(frame_every: int = 1, budget_s: float = 0.006) -> tuple[FusionServo, StandInBus]:
+def make_servo(frame_every: int = 1, budget_s: float = 0.006,
+               answer_by_s: float | None = None) -> tuple[FusionServo, StandInBus]:
     cfg = CellConfig()
     core = RecordingCore(task="t", plan=cfg.training, servo_config=cfg.servo)
     core.calls, core.late = [], []
     bus = StandInBus()
     servo = FusionServo(bus, core, model_path=None, budget_s=budget_s, lockstep_wait_s=2.0,
-                        recording=None, frame_every=frame_every)
+                        recording=None, frame_every=frame_every, answer_by_s=answer_by_s)
     for cam in (1, 2, 3, 4):  # every camera heard once, as after start-up (see the last test)
         servo.watchdog.heard(cam, 0, 0)
     return servo, bus
@@ -120,6 +123,39 @@ def test_a_cycle_whose_frames_are_late_is_answered_from_the_newest_complete_fram
     assert servo.core.calls[-1][:2] == (3, 1)  # from the frames of 1, all four cameras
     assert servo.older_frame_answers == 1 and servo.late_answers == 0
     assert len({c.ipoc for c in corrections(bus)}) == len(corrections(bus))  # one each
+
+
+def test_realtime_a_late_cycle_goes_out_from_older_frames_before_its_state(monkeypatch):
+    """Answer-by: cycle 3's frames (those of 2) are not all in 10 ms after state 2 arrived
+    (a 12 ms cycle, a 2 ms lead): cycle 3 goes out then from the frames of 1, before state
+    3, and not again when state 3 comes."""
+    clock = [100.0]
+    monkeypatch.setattr("services.fusion_servo.time.monotonic", lambda: clock[0])
+    servo, bus = make_servo(budget_s=0.0, answer_by_s=answer_by_s(0.012, 2.0))
+    feed_state(servo, state(1))
+    feed_corners(servo, 1)
+    clock[0] += 0.012
+    feed_state(servo, state(2))
+    feed_corners(servo, 2, cameras=(1, 2, 3))
+    clock[0] += 0.0099
+    servo._maybe_answer()
+    assert [c.ipoc for c in corrections(bus)] == [1, 2]  # still waiting for camera 4
+    clock[0] += 0.0002
+    servo._maybe_answer()
+    assert [c.ipoc for c in corrections(bus)] == [1, 2, 3]
+    assert servo.core.calls[-1][:2] == (3, 1) and servo.older_frame_answers == 1
+    feed_corners(servo, 2, cameras=(4,))  # in after all: the newest frames in hand
+    clock[0] += 0.0019
+    feed_state(servo, state(3))
+    assert [c.ipoc for c in corrections(bus)] == [1, 2, 3]  # 3 not sent twice; 4 waits
+    assert servo.cycle is not None and servo.cycle.frames.ipoc == 3
+    assert servo.last_frames[0].ipoc == 2
+
+
+def test_answer_lead_must_be_inside_the_robot_cycle():
+    assert answer_by_s(0.012, 0.0) is None
+    with pytest.raises(UserError, match="answer-lead-ms"):
+        answer_by_s(0.012, 12.0)
 
 
 def test_without_recent_complete_frames_a_late_cycle_goes_out_with_the_corners_that_came():
