@@ -78,12 +78,17 @@ RUNS = {  # name: (adapter flags, servo flags, hog on, camera.frame_every); with
                      ("--rt-priority", "50", "--answer-budget-ms", "1"), False, 2),
     "rt50-budget0": (("--rt-priority", "50", *NO_LIMIT),
                      ("--rt-priority", "50", "--answer-budget-ms", "0"), False, 2),
+    "rt50-lead0": (("--rt-priority", "50", *NO_LIMIT),
+                   ("--rt-priority", "50", "--answer-lead-ms", "0"), False, 2),
+    "normal-lead0": (NO_LIMIT, ("--answer-lead-ms", "0"), False, 2),
 }
 """``normal``: the cell as configured (a frame every 2nd cycle, the servo answering ahead);
 ``every-frame``: a frame every cycle; ``same-cycle``: a frame every cycle and each cycle
 answered from its own frames (the design before the pipelined answer, as a baseline);
 ``rt50``: the adapter and the servo under SCHED_FIFO 50 (every thread); ``rt50-budget1`` /
-``rt50-budget0``: and a late cycle answered 1 ms / at once after its state, not 2."""
+``rt50-budget0``: and a late cycle answered 1 ms / at once after its state, not 2;
+``-lead0``: a late cycle answered when its state arrives, not ``--answer-lead-ms`` (2 ms)
+before it is due (the behaviour before bd7985c), as the same-window baseline."""
 
 
 def config_with_frame_every(config: Path, frame_every: int, work: Path) -> Path:
