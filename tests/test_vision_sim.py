@@ -7,7 +7,7 @@ import pytest
 
 from common.sim import KINDS, SimCell, SimCellConfig, sample_disturbance
 from common.sim.camera import Intrinsics
-from common.sim.disturb import Lamp
+from common.sim.disturb import Lamp, Reflection
 from common.vision import CornerTracker, ExtractorParams, TrackerParams, extract_corner
 from common.vision.calibrate import calibrate_lens
 
@@ -212,3 +212,19 @@ def test_a_lamp_halo_that_clips_the_bright_side_does_not_move_the_corner():
     assert not res.valid or np.hypot(*(res.corner_px - frame.corner_px)) < 0.15
     blind, _ = _tracked_after(cell, 1, (halo,), replace(params, saturation_grey=256.0))
     assert blind.valid and np.hypot(*(blind.corner_px - frame.corner_px)) > 0.3
+
+
+def test_a_reflection_along_one_edge_that_lifts_its_step_makes_the_corner_invalid():
+    # bench_demo's one steady-RMS miss: a glossy band 7 px beside edge 1 on the bright roof,
+    # for 40 frames. It raised that edge's step by ~40 % and moved the corner by ~0.6 px,
+    # valid; the two edges' steps no longer agree, so the corner is refused.
+    cell = SimCell.default(polarity="dark")
+    band = Reflection(edge=1, offset_px=-7.03, start_px=11.0, length_px=176.1, sigma_px=3.57,
+                      peak=65.9)
+    params = ExtractorParams(polarity="dark")
+    res, frame = _tracked_after(cell, 1, (band,), params)
+    assert not res.valid and res.reason == "edges-differ"
+    blind, _ = _tracked_after(cell, 1, (band,), replace(params, edge_step_tolerance=1.0))
+    assert blind.valid and np.hypot(*(blind.corner_px - frame.corner_px)) > 0.3
+    clean, frame = _tracked_after(cell, 1, (), params)
+    assert clean.valid and np.hypot(*(clean.corner_px - frame.corner_px)) < 0.15
