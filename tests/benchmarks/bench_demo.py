@@ -57,9 +57,10 @@ def judge(cell: CellRun, start: int) -> dict:
     return {"k": k, "rms": np.sqrt(np.mean(steady ** 2, axis=0)), "diverged": diverged}
 
 
-def run_estimator(estimator: str, errors: list[np.ndarray], work: Path, config: Path) -> dict:
+def run_estimator(estimator: str, errors: list[np.ndarray], work: Path, config: Path,
+                  cell_seed: int = 11) -> dict:
     """Train once with ``estimator``, then servo every scenario in the same cell."""
-    spec = CellSpec(lockstep=True, seed=11, estimator=estimator, config=config,
+    spec = CellSpec(lockstep=True, seed=cell_seed, estimator=estimator, config=config,
                     record=work / f"{estimator}.mcap", model=work / f"{estimator}.json")
     t0 = time.monotonic()
     with CellRun(spec, work / estimator) as cell:
@@ -112,21 +113,27 @@ def main() -> None:
                              "10)")
     parser.add_argument("--quick", action="store_true", help="short training, 3 random")
     parser.add_argument("--no-demo", action="store_true", help="skip timing `ibvs demo`")
+    parser.add_argument("--seed", type=int, default=7,
+                        help="seed of the random errors (default 7); the cell's disturbances "
+                             "get seed + 4. Another seed writes its own section")
     args = parser.parse_args()
     config = ROOT / ("tests/data/cell-fast.toml" if args.quick else "deploy/cell.toml")
     n_random = 3 if args.quick else args.random
     n_base = min(n_random, 3 if args.quick else args.random_baselines)
     work = Path(os.environ.get("TMPDIR", "/tmp")) / f"bench-demo-{os.getpid()}"
-    errors = scenario_errors(n_random)
-    results = [run_estimator("gm", errors, work, config)]
-    results += [run_estimator(e, errors[:n_base + 1], work, config) for e in ("gm-paper", "ls")]
+    errors = scenario_errors(n_random, args.seed)
+    cell_seed = args.seed + 4  # 11 for the default 7, as before the option
+    results = [run_estimator("gm", errors, work, config, cell_seed)]
+    results += [run_estimator(e, errors[:n_base + 1], work, config, cell_seed)
+                for e in ("gm-paper", "ls")]
     rows = [row for res in results for row in _rows(res)]
     table = markdown_table(["estimator", "model", "cycles, paper's error",
                             "converged, random", "cycles median / max", "<= 15 cycles",
                             "diverged", "worst steady RMS"], rows)
     body = [f"Real processes over Zenoh (lockstep), config `{config.relative_to(ROOT)}`, "
             f"training with the lamp and sparks on, {SERVO_CYCLES} servo cycles per scenario; "
-            f"random errors of sizes uniform in 0-10 mm, 0-2.5 deg (seed 7), each from where "
+            f"random errors of sizes uniform in 0-10 mm, 0-2.5 deg (seed {args.seed}, the cell's "
+            f"disturbances seed {cell_seed}), each from where "
             f"the last scenario ended, its signs those that bring the robot back towards the "
             f"start (random signs took it past the controller's 6 deg envelope). Converged = "
             f"within 0.1 mm / 0.0002 rad on every DOF for {STAY_CYCLES} cycles. Targets: <= 15 "
@@ -141,9 +148,12 @@ def main() -> None:
         body += ["`ibvs demo` wall time (target < 2 minutes):", "",
                  markdown_table(["command", "wall time", "exit", "summary"], demo_rows)]
     body.append(f"\nLoad average at the end: {os.getloadavg()[0]:.1f}.")
-    write_section("demo", "The cell end to end (issue 5)", "\n".join(body),
-                  command="python -m tests.benchmarks.bench_demo" + (" --quick" if args.quick
-                                                                      else ""))
+    name, title = "demo", "The cell end to end (issue 5)"
+    command = "python -m tests.benchmarks.bench_demo" + (" --quick" if args.quick else "")
+    if args.seed != 7:
+        name, title = f"demo-seed{args.seed}", f"The cell end to end, seed {args.seed} (issue 5)"
+        command += f" --seed {args.seed}" + (" --no-demo" if args.no_demo else "")
+    write_section(name, title, "\n".join(body), command=command)
     print("\n".join(body))
 
 
