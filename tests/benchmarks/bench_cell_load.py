@@ -543,6 +543,26 @@ inverse instead of nine solves, from ef40785 `camera.max_jump_px_per_cycle = 65`
 window of the f9c3d26 rows, the code before the session (ddb67ac, run from a worktree with
 the same model, kept out of the table) gave normal 363 late and 1.39 cores, its cameras
 5.8-6.3 ms CPU per frame against 5.2-5.8 ms.
+Session 5: from bd7985c the servo answers a cycle whose frames are late `--answer-lead-ms`
+(2 ms) before its state is due, not when the state arrives; the `-lead0` rows are the same
+code with the lead 0, in the same window (the second round in reverse order). rt50: 0 and 0
+late against 1 and 4, p99 at the adapter 1.34 and 0.23 ms against 3.17 and 2.22 ms, holds
+1240 / 213 against 1728 / 203. Normal scheduling: 166 / 64 late against 84 / 64, no
+difference beyond the windows' noise. The same code took 1.40 cores in the first window and
+1.08 in the second (cameras 5.2-5.8 against 3.8-4.2 ms per frame): the machine's load decides
+the CPU target. In the 10-minute rt50 run my own experiments ran for about 3 of the minutes
+(load 10): 3 late in 50,003, p99 0.35 ms, 1.06 cores. Its memory: the cameras stepped once by
+2-5 MiB at about 7.5 minutes and were flat before and after (sampled every 30 s); the recorder
+grew 37 -> 44 MiB, 3 MiB in the first minute, then about 0.3 MiB a minute: the MCAP writer keeps
+a chunk index per flushed chunk (one a second) for the file's summary until the file is closed
+(a throwaway script, 600 messages a second on 20 channels, one flush a second: 0.95 MiB a
+minute, traced); `ibvs record --rotate-s` / `--rotate-mb` bound it. `hog-rt50 (117642d)`: its
+worst error is the end of a start-up that went the wrong way. Two cameras starved by the hog
+(silent for 39 cycles) still rendered the previous car body when `servo` began, 25 cycles
+after the new car: the simulated scene reaches each camera worker on its own, after states
+it already framed. The first frames mixed two car bodies, the robot went 6 mm and 30 mrad the
+wrong way, held, and converged by cycle 70, inside the window. A simulation artefact (a real
+car body does not jump), but the servo cannot tell a frame set that mixes two scenes.
 
 {summary}
 
