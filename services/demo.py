@@ -58,9 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="switch the lamp, sparks and reflections off")
     parser.add_argument("--rt-priority", type=int, default=DEMO_RT_PRIORITY, metavar="P",
                         help="realtime: the robot-adapter and the fusion-servo under "
-                             f"SCHED_FIFO P (default {DEMO_RT_PRIORITY} = off; 50: far fewer "
-                             "late cycles; needs root or CAP_SYS_NICE, else they warn and "
-                             "run normally)")
+                             f"SCHED_FIFO P (default {DEMO_RT_PRIORITY}; 0 = normal "
+                             "scheduling, far more late cycles on a busy machine; needs root "
+                             "or CAP_SYS_NICE, else they warn and run normally)")
     parser.add_argument("--no-fallback", action="store_true",
                         help="realtime: if this machine cannot keep the 12 ms cycle (the robot "
                              "stops after too many late corrections), fail instead of running "
@@ -69,12 +69,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 VOLUME_MM_RAD = np.array([10.0, 10.0, 10.0, 0.0436, 0.0436, 0.0436])
 """The trained volume with the default training plan: +-10 mm, +-2.5 deg."""
-DEMO_RT_PRIORITY = 0
-"""Realtime demo: normal scheduling by default. SCHED_FIFO 50 for the adapter and the servo
-(``--rt-priority 50``) cuts late cycles from about 1,000 to 2-5 in 10,000 (docs/BENCHMARKS.md,
-cell load), but with it the realtime training's model was refused by the support test (DOF b)
-in 3 of 7 demo runs on the 2-core test machine, which is not understood yet; without it the
-demo trains every time and falls back to lockstep when too many cycles are late."""
+DEMO_RT_PRIORITY = 50
+"""Realtime demo: the robot-adapter and the fusion-servo under SCHED_FIFO 50 (every thread).
+On the 2-core test machine that gave 0 late cycles in 10,000 with the servo's answer lead,
+against 64-166 with normal scheduling (docs/BENCHMARKS.md, cell load), and 3 of 3 realtime
+demos trained, servoed in realtime and converged (11-19 cycles). The model refusals once seen
+with it (session 3) came from training on cycles without frames, fixed in 1699f2e. Without
+root or CAP_SYS_NICE the two services warn and run normally; ``--rt-priority 0`` turns it
+off."""
 
 
 def _raise_interrupt(_signum: int, _frame: object) -> None:
