@@ -515,6 +515,9 @@ class SimScene(Message):
         Vec(6), "pose error of the nominal tool pose for this car: mm for x,y,z, rad for a,b,c")
     disturb: bool = spec(Bool(), "disturbances (lamp, sparks, ...) on")
     seed: int = spec(Int(), "seed of the scene's disturbances and noise")
+    from_ipoc: int = spec(Int(), "first robot cycle the scene holds for: camera workers frame "
+                          "earlier states with the scene before it, and sim/truth takes it "
+                          "from then (0: at once)", default=0)
 
 
 @message_type

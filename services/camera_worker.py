@@ -197,6 +197,9 @@ class CameraWorker:
         self.states = LatestSlot(in_order=_is_lockstep)
         self.scenes = LatestSlot()
         self.scene_id = -1
+        self.pending_scene: SimScene | None = None  # received, holds from its from_ipoc
+        self.late_scenes = 0  # scenes that came after a state they hold for was framed
+        self.last_framed_ipoc = -1
         self.older_scene: tuple[int, int] = (-1, 0)  # (scene, times in a row) below ours
         self.frames = 0
         self.failed_frames = 0
@@ -228,20 +231,34 @@ class CameraWorker:
         self.older_scene = (scene.scene, times + 1 if seen == scene.scene else 1)
         return self.older_scene[1] >= SCENE_RESYNC
 
-    def _apply_scene(self) -> None:
+    def _apply_scene(self, ipoc: int) -> None:
+        """Before framing the state of ``ipoc``: the newest scene received becomes pending,
+        and a pending scene is applied once ``ipoc`` reaches its ``from_ipoc`` (so every
+        worker frames a cycle with the same car body, however late its message came)."""
         scene = self.scenes.take(0.0)
-        if isinstance(scene, SimScene) and self._scene_is_new(scene):
-            assert isinstance(self.pipeline.source, SimSource)
-            self.older_scene = (-1, 0)
-            self.pipeline.source.set_scene(np.array(scene.car_pose), scene.disturb, scene.seed)
-            self.pipeline.reset()
-            self.scene_id = scene.scene
-            log.info("camera %d: scene %d (disturbances %s)", self.camera, scene.scene,
-                     "on" if scene.disturb else "off")
+        if isinstance(scene, SimScene) and self._scene_is_new(scene) and (
+                self.pending_scene is None or scene.scene != self.pending_scene.scene):
+            if 0 <= scene.from_ipoc <= self.last_framed_ipoc and scene.scene > self.scene_id:
+                self.late_scenes += 1
+                self._warn.warning("scene", f"camera {self.camera}: scene {scene.scene} came "
+                                            f"after ipoc {scene.from_ipoc}, which it holds "
+                                            f"for, was framed with the scene before")
+            self.pending_scene = scene
+        scene = self.pending_scene
+        if scene is None or ipoc < scene.from_ipoc:
+            return
+        assert isinstance(self.pipeline.source, SimSource)
+        self.pending_scene, self.older_scene = None, (-1, 0)
+        self.pipeline.source.set_scene(np.array(scene.car_pose), scene.disturb, scene.seed)
+        self.pipeline.reset()
+        self.scene_id = scene.scene
+        log.info("camera %d: scene %d from ipoc %d (disturbances %s)", self.camera, scene.scene,
+                 ipoc, "on" if scene.disturb else "off")
 
     def step(self, state: RobotState) -> None:
         """One frame for ``state``: extract and publish."""
-        self._apply_scene()
+        self._apply_scene(state.ipoc)
+        self.last_framed_ipoc = state.ipoc
         try:
             x, y, valid, quality, reason = self.pipeline.process(state.ipoc,
                                                                  np.array(state.rist))
@@ -290,8 +307,8 @@ def run(args: argparse.Namespace) -> int:
         if cfg.camera.sched_idle:
             idle_priority_for_frames()
         worker.run(stop, trigger, fps)
-        log.info("camera %d: %d frames (%d failed), %d robot states skipped, %d refused",
-                 args.camera, worker.frames, worker.failed_frames, worker.states.overwritten,
-                 worker.filter.refused)
+        log.info("camera %d: %d frames (%d failed), %d robot states skipped, %d refused, "
+                 "%d scenes late", args.camera, worker.frames, worker.failed_frames,
+                 worker.states.overwritten, worker.filter.refused, worker.late_scenes)
     pipeline.source.close()
     return 0

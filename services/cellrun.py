@@ -22,7 +22,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -259,6 +259,20 @@ class CellRun:
             raise UserError(f"{target} {command}: {reply.message if reply else 'no answer'}")
         return reply
 
+    def new_car(self, initial_error_mm_rad: Sequence[float], from_robot: bool = False,
+                settle_cycles: int = 25, allow_stop: bool = False) -> int:
+        """A new car body off by the initial error (mm, rad; of the nominal tool pose, or with
+        ``from_robot`` of the robot's pose now); returns once it has been in place for
+        ``settle_cycles`` cycles (the camera workers' trackers find its corners again): the
+        IPOC it holds from (``SimScene.from_ipoc``). ``allow_stop``: as for
+        :meth:`Watch.wait_cycles`."""
+        reply = self.ask("sim", "new-car", initial_error=list(map(float, initial_error_mm_rad)),
+                         from_robot=from_robot)
+        from_ipoc = int(reply.data.get("from_ipoc", self.watch.ipoc))
+        self.watch.wait_cycles(max(from_ipoc - self.watch.ipoc, 0) + settle_cycles, 60.0,
+                               allow_stop=allow_stop)
+        return from_ipoc
+
     def train(self, echo: Callable[[str], None] = lambda _l: None,
               timeout_s: float = 900.0) -> TrainResult:
         """Train on the nominal car; the result (raises UserError if none came)."""
@@ -298,9 +312,7 @@ class CellRun:
         servo ``cycles`` cycles; the start IPOC.
         """
         self.ask("servo", "hold")
-        self.ask("sim", "new-car", initial_error=list(map(float, initial_error_mm_rad)),
-                 from_robot=from_robot)
-        self.watch.wait_cycles(25, 60.0)  # the camera workers pick up the new scene
+        self.new_car(initial_error_mm_rad, from_robot=from_robot)
         self._new_motion()
         self.ask("servo", "servo")
         start = self.watch.ipoc

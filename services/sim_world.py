@@ -41,6 +41,12 @@ from services.cellconfig import add_config_argument, load_cell_config
 
 log = logging.getLogger("sim-world")
 SCENE_REPEAT_S = 1.0
+SCENE_LEAD_CYCLES = 25
+"""A new scene holds from this many cycles after the newest state (``SimScene.from_ipoc``):
+the time its message has to reach every camera worker before the first frame it is for. When
+each worker applied a scene as it arrived, a worker starved by a CPU hog framed a state with
+the car body before while the others had the new one, and the servo's first frames mixed two
+car bodies (docs/BENCHMARKS.md, cell load, hog-rt50 117642d)."""
 
 
 @dataclass(frozen=True)
@@ -52,12 +58,13 @@ class Scene:
     initial_error_mm_rad: tuple[float, ...]
     disturb: bool
     seed: int
+    from_ipoc: int = 0
 
     def message(self) -> SimScene:
         """As the ``sim/scene`` message."""
         return SimScene(scene=self.scene, car_pose=self.car_pose_mm_deg,
                         initial_error=self.initial_error_mm_rad, disturb=self.disturb,
-                        seed=self.seed)
+                        seed=self.seed, from_ipoc=self.from_ipoc)
 
 
 class World:
@@ -67,9 +74,23 @@ class World:
         self.cell = cell
         nominal = tuple(float(v) for v in cell.nominal_car_pose_mm_deg)
         self.scene = Scene(0, nominal, (0.0,) * 6, disturb, seed)
+        self.before = self.scene  # the scene until ``self.scene.from_ipoc``
         self._lock = threading.Lock()
         self.robot_pose_mm_deg: np.ndarray | None = None
+        self.last_ipoc = -1
         self.states = StateFilter()
+
+    def _next(self, **changes: object) -> Scene:
+        """The next scene (number + 1), holding from ``SCENE_LEAD_CYCLES`` after the newest
+        state; the current one stays in force until then (lock held)."""
+        self.before = self.in_force(self.last_ipoc + 1)
+        self.scene = replace(self.scene, scene=self.scene.scene + 1,
+                             from_ipoc=self.last_ipoc + 1 + SCENE_LEAD_CYCLES, **changes)
+        return self.scene
+
+    def in_force(self, ipoc: int) -> Scene:
+        """The scene of robot cycle ``ipoc``."""
+        return self.scene if ipoc >= self.scene.from_ipoc else self.before
 
     def new_car(self, initial_error_mm_rad: np.ndarray | None,
                 from_pose_mm_deg: np.ndarray | None = None) -> Scene:
@@ -82,17 +103,14 @@ class World:
                 car = self.cell.car_pose_for_initial_error(initial_error_mm_rad,
                                                            tool_pose_mm_deg=from_pose_mm_deg)
             err = self.cell.initial_error_for_car_pose(car)
-            self.scene = replace(self.scene, scene=self.scene.scene + 1,
-                                 car_pose_mm_deg=tuple(map(float, car)),
-                                 initial_error_mm_rad=tuple(map(float, err)),
-                                 seed=self.scene.seed + 1)
-            return self.scene
+            return self._next(car_pose_mm_deg=tuple(map(float, car)),
+                              initial_error_mm_rad=tuple(map(float, err)),
+                              seed=self.scene.seed + 1)
 
     def set_disturb(self, on: bool) -> Scene:
         """Turn the disturbances on or off (a new scene number, same car)."""
         with self._lock:
-            self.scene = replace(self.scene, scene=self.scene.scene + 1, disturb=bool(on))
-            return self.scene
+            return self._next(disturb=bool(on))
 
     def truth(self, state: RobotState) -> SimTruth | None:
         """The true pose error of the robot's actual pose for the current car; None for a
@@ -100,7 +118,10 @@ class World:
         if not self.states.accept(state.ipoc, state.seq):
             return None
         self.robot_pose_mm_deg = np.array(state.rist)
-        err = self.cell.pose_error_mm_rad(state.rist, self.scene.car_pose_mm_deg)
+        with self._lock:
+            self.last_ipoc = state.ipoc
+            car = self.in_force(state.ipoc).car_pose_mm_deg
+        err = self.cell.pose_error_mm_rad(state.rist, car)
         return SimTruth(ipoc=state.ipoc, pose_error=tuple(map(float, err)))
 
     def handle(self, cmd: Command) -> Reply:
@@ -132,7 +153,8 @@ class World:
 
 
 def _data(scene: Scene) -> dict:
-    return {"scene": scene.scene, "car_pose": list(scene.car_pose_mm_deg),
+    return {"scene": scene.scene, "from_ipoc": scene.from_ipoc,
+            "car_pose": list(scene.car_pose_mm_deg),
             "initial_error": list(scene.initial_error_mm_rad), "disturb": scene.disturb}
 
 

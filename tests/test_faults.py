@@ -59,8 +59,7 @@ def _status_since(cell, mark):
 
 
 def _start_servo(cell, error=PAPER_INITIAL_ERROR_MM_RAD, cycles=5):
-    cell.ask("sim", "new-car", initial_error=list(error))
-    cell.watch.wait_cycles(25, 60.0)
+    cell.new_car(list(error))
     cell.ask("servo", "servo")
     return cell.watch.wait_cycles(cycles, 60.0)
 

@@ -17,7 +17,7 @@ from common.messages import Command, RobotState, SimScene, SimTruth
 from common.sim import SimCell
 from services.bus import Bus, BusConfig
 from services.cellrun import stop_process_group
-from services.sim_world import World
+from services.sim_world import SCENE_LEAD_CYCLES, World
 from tests.test_robot_adapter import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,6 +44,19 @@ def test_truth_only_for_the_adapters_stream(world):
     assert world.robot_pose_mm_deg[0] == pytest.approx(DEFAULT_START_POSE_MM_DEG[0])
     assert world.truth(state(4, 3)).ipoc == 4  # the stream goes on
     assert world.handle(Command(command="status")).data["refused_states"] == 3
+
+
+def test_a_new_car_holds_from_its_from_ipoc_in_the_truth():
+    w = World(SimCell.default(), seed=1, disturb=False)
+    for ipoc in (1, 2, 3):
+        before = w.truth(state(ipoc, ipoc - 1))
+    reply = w.handle(Command(command="new-car", args={"initial_error": [5, 0, 0, 0, 0, 0]}))
+    from_ipoc = reply.data["from_ipoc"]
+    assert from_ipoc == 4 + SCENE_LEAD_CYCLES and w.scene.message().from_ipoc == from_ipoc
+    errors = {ipoc: w.truth(state(ipoc, ipoc - 1)).pose_error[0]
+              for ipoc in range(4, from_ipoc + 2)}
+    assert errors[from_ipoc - 1] == pytest.approx(before.pose_error[0])  # the car before
+    assert errors[from_ipoc] == pytest.approx(before.pose_error[0] + 5.0, abs=1e-6)
 
 
 class Seen:

@@ -323,8 +323,7 @@ def adapter_status(cell: CellRun) -> dict:
 
 
 def _servo_from_paper_error(cell: CellRun) -> None:
-    cell.ask("sim", "new-car", initial_error=list(map(float, PAPER_INITIAL_ERROR_MM_RAD)))
-    cell.watch.wait_cycles(25, 60.0, allow_stop=True)
+    cell.new_car(PAPER_INITIAL_ERROR_MM_RAD, allow_stop=True)
     cell.ask("servo", "servo")
     cell.watch.wait_cycles(100, 60.0, allow_stop=True)  # converge (~20 cycles) first
 
