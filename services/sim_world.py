@@ -41,12 +41,14 @@ from services.cellconfig import add_config_argument, load_cell_config
 
 log = logging.getLogger("sim-world")
 SCENE_REPEAT_S = 1.0
-SCENE_LEAD_CYCLES = 25
-"""A new scene holds from this many cycles after the newest state (``SimScene.from_ipoc``):
-the time its message has to reach every camera worker before the first frame it is for. When
-each worker applied a scene as it arrived, a worker starved by a CPU hog framed a state with
-the car body before while the others had the new one, and the servo's first frames mixed two
-car bodies (docs/BENCHMARKS.md, cell load, hog-rt50 117642d)."""
+SCENE_LEAD_CYCLES = 100
+"""A new scene holds from this many cycles (1.2 s) after the newest state
+(``SimScene.from_ipoc``): the time its message has to reach every camera worker before the
+first frame it is for, longer than the once-a-second repeat, so a worker that missed the
+first message gets the repeat in time. When each worker applied a scene as it came, a worker
+starved by a CPU hog framed the new car's first cycles with the old car, and the servo's first
+frames mixed two car bodies (docs/BENCHMARKS.md, cell load, hog-rt50 117642d); with 25 cycles
+a worker just started still got it 61 cycles late."""
 
 
 @dataclass(frozen=True)
