@@ -561,7 +561,13 @@ worst error is the end of a start-up that went the wrong way. Two cameras starve
 after the new car: the simulated scene reaches each camera worker on its own, after states
 it already framed. The first frames mixed two car bodies, the robot went 6 mm and 30 mrad the
 wrong way, held, and converged by cycle 70, inside the window. A simulation artefact (a real
-car body does not jump), but the servo cannot tell a frame set that mixes two scenes.
+car body does not jump), and the servo cannot tell a frame set that mixes two scenes. Fixed
+in the simulation: a new scene holds from `SimScene.from_ipoc`, which sim-world sets ahead,
+and every worker frames each cycle with the scene in force at it. With a 25-cycle lead
+(`hog-rt50 (scene from_ipoc)`) a worker that had only just started still got it 61 cycles
+late and the start went the wrong way again; with 100 cycles, past the scene's
+once-a-second repeat (`hog-rt50 (scene lead 100)`), no scene was late, the start converged in
+5 cycles, and the window's worst error was 0.18 mm / 0.40 mrad.
 
 {summary}
 
