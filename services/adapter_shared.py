@@ -85,9 +85,9 @@ def add_controller_arguments(group: argparse._ArgumentGroup) -> None:
     group.add_argument("--lockstep-timeout", type=float, default=2.0, metavar="S",
                        help="lockstep: wall-clock seconds to wait for a correction before "
                             "the cycle counts as late (default 2)")
-    group.add_argument("--spin-ms", type=float, default=1.0, metavar="MS",
+    group.add_argument("--spin-ms", type=float, default=SPIN_MS, metavar="MS",
                        help="realtime: busy-wait this long before each cycle start, for a "
-                            "low jitter (default 1)")
+                            f"lower start jitter (default {SPIN_MS:g}: sleep to the start)")
     add_rt_priority_argument(group, "the cycle thread")
 
 
@@ -103,6 +103,13 @@ def check_rt_priority(priority: int) -> None:
     """ConfigError unless ``--rt-priority`` is 0 (off) or 1..99."""
     if not 0 <= priority <= 99:
         raise ConfigError(f"--rt-priority {priority}: must be 0 (off) or 1..99")
+
+
+SPIN_MS = 0.0
+"""The emulated controller sleeps to each cycle's start. Spinning its last 1 ms (the default
+until this session) cost the adapter 0.058 cores more under SCHED_FIFO (0.151 against 0.093;
+the spin never yields there) for a start lag of 17 / 185 us (p50 / p99) instead of
+249 / 596 us, with 0 late cycles either way (docs/BENCHMARKS.md, cell load, rt50-spin0)."""
 
 
 def add_wait_arguments(group: argparse._ArgumentGroup) -> None:

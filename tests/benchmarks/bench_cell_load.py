@@ -81,6 +81,8 @@ RUNS = {  # name: (adapter flags, servo flags, hog on, camera.frame_every); with
     "rt50-lead0": (("--rt-priority", "50", *NO_LIMIT),
                    ("--rt-priority", "50", "--answer-lead-ms", "0"), False, 2),
     "normal-lead0": (NO_LIMIT, ("--answer-lead-ms", "0"), False, 2),
+    "rt50-spin0": (("--rt-priority", "50", "--spin-ms", "0", *NO_LIMIT), ("--rt-priority", "50"),
+                   False, 2),
 }
 """``normal``: the cell as configured (a frame every 2nd cycle, the servo answering ahead);
 ``every-frame``: a frame every cycle; ``same-cycle``: a frame every cycle and each cycle
@@ -88,7 +90,9 @@ answered from its own frames (the design before the pipelined answer, as a basel
 ``rt50``: the adapter and the servo under SCHED_FIFO 50 (every thread); ``rt50-budget1`` /
 ``rt50-budget0``: and a late cycle answered 1 ms / at once after its state, not 2;
 ``-lead0``: a late cycle answered when its state arrives, not ``--answer-lead-ms`` (2 ms)
-before it is due (the behaviour before bd7985c), as the same-window baseline."""
+before it is due (the behaviour before bd7985c), as the same-window baseline; ``rt50-spin0``:
+the adapter sleeps to each cycle's start instead of spinning its last ``--spin-ms`` (1 ms, the
+default when it was measured; 0 is the default since)."""
 
 
 def config_with_frame_every(config: Path, frame_every: int, work: Path) -> Path:
@@ -567,7 +571,11 @@ and every worker frames each cycle with the scene in force at it. With a 25-cycl
 (`hog-rt50 (scene from_ipoc)`) a worker that had only just started still got it 61 cycles
 late and the start went the wrong way again; with 100 cycles, past the scene's
 once-a-second repeat (`hog-rt50 (scene lead 100)`), no scene was late, the start converged in
-5 cycles, and the window's worst error was 0.18 mm / 0.40 mrad.
+5 cycles, and the window's worst error was 0.18 mm / 0.40 mrad. `rt50-spin0 (spin A/B)`:
+the adapter sleeping to each cycle's start instead of spinning its last 1 ms took 0.093 cores
+against 0.151 (under SCHED_FIFO the spin never yields), its start lag 249 / 596 us (p50 /
+p99) against 17 / 185 us, 0 late either way; `--spin-ms` defaults to 0 since (the run of it
+shown is the second of two; the first: 0 late, p99 0.76 ms).
 
 {summary}
 
