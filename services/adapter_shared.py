@@ -107,7 +107,7 @@ def check_rt_priority(priority: int) -> None:
 
 SPIN_MS = 0.0
 """The emulated controller sleeps to each cycle's start. Spinning its last 1 ms (the default
-until this session) cost the adapter 0.058 cores more under SCHED_FIFO (0.151 against 0.093;
+before bc2d9f5) cost the adapter 0.058 cores more under SCHED_FIFO (0.151 against 0.093;
 the spin never yields there) for a start lag of 17 / 185 us (p50 / p99) instead of
 249 / 596 us, with 0 late cycles either way (docs/BENCHMARKS.md, cell load, rt50-spin0)."""
 

@@ -268,7 +268,7 @@ class CellRun:
         :meth:`Watch.wait_cycles`."""
         reply = self.ask("sim", "new-car", initial_error=list(map(float, initial_error_mm_rad)),
                          from_robot=from_robot)
-        from_ipoc = int(reply.data.get("from_ipoc", self.watch.ipoc))
+        from_ipoc = int(reply.data["from_ipoc"])
         self.watch.wait_cycles(max(from_ipoc - self.watch.ipoc, 0) + settle_cycles, 60.0,
                                allow_stop=allow_stop)
         return from_ipoc

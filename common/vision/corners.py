@@ -64,13 +64,6 @@ class ExtractorParams:
     steps (median sub-pixel contrast) must agree within this share of the larger; a step that
     differs more (a reflection along one edge lifting its bright side, a shadow) has moved that
     edge, and the corner is invalid ("edges-differ"); 1 turns the test off.
-    ``min_edge_span_ratio``: each edge's samples must span at least this share of their mean
-    distance from the corner: a short piece far out (the rest dropped under a reflection or an
-    occlusion) extrapolates its angle error to the corner (25 px of edge 155 px out moved it by
-    0.4-1.2 px); invalid "short-edge". Off (0) by default: on the bench's moving sequences 0.3
-    cut reflections' errors over 0.2 px from 12.2 % to 4.2 % of frames (gross ones 5.2 % -> 0)
-    but raised occlusions' gross errors from 0.4 % to 1.8 % (with the real corner refused, the
-    search took the occluder's corner); clean frames' fits go down to 0.41.
 
     ``lens_k``: the lens's radial distortion as the dimensionless division-model coefficient
     about the image centre (:class:`common.vision.lens.RadialLens`; < 0 for barrel distortion,
@@ -107,7 +100,6 @@ class ExtractorParams:
     min_contrast: float = 12.0
     saturation_grey: float = SATURATION_GREY
     edge_step_tolerance: float = 0.2
-    min_edge_span_ratio: float = 0.0
     min_edge_samples: int = 15
     full_frame_scale: int = 4
     refine_window_px: int = 320
@@ -505,8 +497,6 @@ def corner_result(fit: CornerFit, window: tuple[int, int, int, int], p: Extracto
     lo_step, hi_step = sorted(fit.edge_contrast)
     if hi_step - lo_step > p.edge_step_tolerance * hi_step:
         return CornerResult.invalid("edges-differ", **diag)
-    if any(t1 - t0 < p.min_edge_span_ratio * 0.5 * (t0 + t1) for t0, t1 in fit.t_range_px):
-        return CornerResult.invalid("short-edge", **diag)
     if not (0 <= fit.corner[0] <= w - 1 and 0 <= fit.corner[1] <= h - 1):
         return CornerResult.invalid("outside-window", **diag)
     return CornerResult(x=float(fit.corner[0] + x0), y=float(fit.corner[1] + y0), valid=True,

@@ -72,7 +72,7 @@ def sample_edge(image_f32: np.ndarray, corner: np.ndarray, ray_dir: np.ndarray,
     each end (a highlight just outside the profile would bias its plateau unseen). So are
     profiles with a sample at or above ``saturation_grey`` (or at 0): the sensor clipped them,
     the step is no longer symmetric and ``s_e`` moves towards the unclipped side (a lamp's halo
-    lifting the bright side to 255 moved edges by up to 0.6 px and the corner with them).
+    lifting the bright side to 255 moved the corner by over 0.3 px: tests/test_vision_sim.py).
     """
     if len(t_px) == 0:
         return EdgeSamples(np.zeros((0, 2)), np.zeros(0), np.zeros(0))

@@ -558,20 +558,21 @@ the CPU target. In the 10-minute rt50 run my own experiments ran for about 3 of 
 2-5 MiB at about 7.5 minutes and were flat before and after (sampled every 30 s); the recorder
 grew 37 -> 44 MiB, 3 MiB in the first minute, then about 0.3 MiB a minute: the MCAP writer keeps
 a chunk index per flushed chunk (one a second) for the file's summary until the file is closed
-(a throwaway script, 600 messages a second on 20 channels, one flush a second: 0.95 MiB a
-minute, traced); `ibvs record --rotate-s` / `--rotate-mb` bound it. `hog-rt50 (117642d)`: its
-worst error is the end of a start-up that went the wrong way. Two cameras starved by the hog
-(silent for 39 cycles) still rendered the previous car body when `servo` began, 25 cycles
-after the new car: the simulated scene reaches each camera worker on its own, after states
-it already framed. The first frames mixed two car bodies, the robot went 6 mm and 30 mrad the
-wrong way, held, and converged by cycle 70, inside the window. A simulation artefact (a real
-car body does not jump), and the servo cannot tell a frame set that mixes two scenes. Fixed
-in the simulation: a new scene holds from `SimScene.from_ipoc`, which sim-world sets ahead,
-and every worker frames each cycle with the scene in force at it. With a 25-cycle lead
-(`hog-rt50 (scene from_ipoc)`) a worker that had only just started still got it 61 cycles
-late and the start went the wrong way again; with 100 cycles, past the scene's
-once-a-second repeat (`hog-rt50 (scene lead 100)`), no scene was late, the start converged in
-5 cycles, and the window's worst error was 0.18 mm / 0.40 mrad. `rt50-spin0 (spin A/B)`:
+(`python tests/benchmarks/bench_mcap_index.py`: 600 messages a second on 20 channels, one
+flush a second, 0.95 MiB a minute); `ibvs record --rotate-s` / `--rotate-mb` bound it.
+`hog-rt50 (117642d)`: its worst error is the end of a start-up that went the wrong way. Two
+cameras starved by the hog (silent for 39 cycles) still rendered the previous car body when
+`servo` began, 25 cycles after the new car: the simulated scene reaches each camera worker on
+its own, after states it already framed. The first frames mixed two car bodies, the robot went
+6 mm and 30 mrad the wrong way, held, and converged by cycle 70, inside the window. A
+simulation artefact (a real car body does not jump), and the servo cannot tell a frame set that
+mixes two scenes. Fixed in the simulation: a new scene holds from `SimScene.from_ipoc`, which
+sim-world sets ahead, and every worker frames each cycle with the scene in force at it. With a
+25-cycle lead (`hog-rt50 (scene from_ipoc)`) a worker that had only just started still got it
+61 cycles late and the start went the wrong way again; with 100 cycles, past the scene's
+once-a-second repeat (`hog-rt50 (scene lead 100)`), no scene was late, the start converged in 5
+cycles, and the window's worst error was 0.18 mm / 0.40 mrad.
+`rt50-spin0 (spin A/B)`:
 the adapter sleeping to each cycle's start instead of spinning its last 1 ms took 0.093 cores
 against 0.151 (under SCHED_FIFO the spin never yields), its start lag 249 / 596 us (p50 /
 p99) against 17 / 185 us, 0 late either way; `--spin-ms` defaults to 0 since (the run of it
