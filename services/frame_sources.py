@@ -11,10 +11,10 @@ two cores; real sources ignore it. With ``window_only`` the simulated source han
 window (``Grabbed.origin_px`` says where it lies in the frame) and computes nothing outside it;
 otherwise the rest of the frame is a cheap coarse fill. Given also a ``band``
 (:meth:`common.vision.tracker.CornerTracker.fast_band`: the pixels the tracker's fast path
-reads), it renders first only the tiles of the window that hold the band (about a fifth of
-the window) and hands out a partial image with a ``complete`` callback that renders the window
-(same pixels: same noise and disturbances); the tracker calls it only when the fast path cannot
-answer from the band.
+reads), it renders first only a rectangle or two per edge that hold the band
+(:meth:`~common.vision.band.Band.boxes`: about a seventh of the window) and hands out a partial
+image with a ``complete`` callback that renders the window (same pixels: same noise and
+disturbances); the tracker calls it only when the fast path cannot answer from the band.
 """
 
 from __future__ import annotations
@@ -36,12 +36,10 @@ from common.sim.render import (
     clip_roi,
     exact_margin_px,
     noise_offset,
-    render_tiles,
     render_with_noise,
 )
 from common.vision.band import Band
 
-BAND_TILE_PX = 32  # the band is rendered in tiles of this side (a 320 px window: 10 x 10)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
 
 
@@ -210,7 +208,7 @@ class SimSource:
         self.window_only = window_only
         self.scene = cell.config.scene()
         self.look = cell.config.look
-        self.margin_px = int(np.ceil(3.0 * self.look.blur_sigma_px)) + 1  # >= the blur's
+        self.margin_px = exact_margin_px(self.look)  # a rectangle's pixels equal the frame's
         self.disturbance_config = disturbances
         self.delay = PoseDelayLine(capture_latency_cycles)
         self.set_scene(car_pose_mm_deg=None, disturb=False, seed=0)
@@ -238,13 +236,12 @@ class SimSource:
         def window() -> np.ndarray:
             return self._window_pixels(view, box, noise_xy, active)
 
-        tiles = None if band is None else self._band_tiles(band, box)
-        if tiles is None:
+        if band is None:
             return Grabbed(window(), "", kinds, origin_px=origin)
         image = np.zeros((box[3], box[2]), np.uint8)
-        pixels = render_tiles(view, self.scene, self.look, tiles, BAND_TILE_PX, noise_xy, active)
-        for (tx, ty), tile in zip(tiles - np.array(origin), pixels, strict=True):
-            image[ty:ty + BAND_TILE_PX, tx:tx + BAND_TILE_PX] = tile
+        for x, y, w, h in band.boxes(box, self.margin_px):
+            image[y - box[1]:y - box[1] + h, x - box[0]:x - box[0] + w] = \
+                self._window_pixels(view, (x, y, w, h), noise_xy, active)
         return Grabbed(image, "", kinds, origin_px=origin, complete=window)
 
     def _window_pixels(self, view: CameraView, box: tuple[int, int, int, int],
@@ -252,17 +249,6 @@ class SimSource:
         """The whole window ``box`` (x0, y0, w, h), rendered with its blur margin."""
         sub, (x, y, w, h) = window_view(view, box, self.margin_px)
         return render_with_noise(sub, self.scene, self.look, noise_xy, active)[y:y + h, x:x + w]
-
-    def _band_tiles(self, band: Band, box: tuple[int, int, int, int]) -> np.ndarray | None:
-        """Top-left corners of the window's tiles that hold ``band``, or None when the window
-        is not a whole number of tiles or a tile's margin would leave the frame."""
-        x0, y0, w, h = box
-        W, H = self.cell.image_size
-        m = exact_margin_px(self.look)
-        if w % BAND_TILE_PX or h % BAND_TILE_PX or x0 < m or y0 < m or x0 + w + m > W \
-                or y0 + h + m > H:
-            return None
-        return band.tiles(box, BAND_TILE_PX)
 
     def close(self) -> None:
         """Nothing to release."""

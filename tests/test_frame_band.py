@@ -1,8 +1,8 @@
 """Partial frames: the simulated camera renders only the fast path's band, and nothing changes.
 
-The tiles of the band equal the whole frame's pixels, a band covers every pixel it promises,
-and a camera pipeline fed partial frames measures the very corners (bit for bit) a pipeline fed
-whole windows measures, disturbances and motion included.
+The band's rectangles equal the whole window's pixels (at the frame's border too), they cover
+every pixel the band promises, and a camera pipeline fed partial frames measures the very
+corners (bit for bit) a pipeline fed whole windows measures, disturbances and motion included.
 """
 
 from __future__ import annotations
@@ -12,12 +12,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from common.sim import DisturbanceConfig, Disturber, SimCell
+from common.sim import DisturbanceConfig
 from common.sim.disturb import KINDS
-from common.sim.render import exact_margin_px, render_tiles, render_with_noise
 from common.vision.band import Band, PartialImage
 from services.camera_worker import make_pipeline
 from services.cellconfig import load_cell_config
+from services.frame_sources import SimSource
 from tests.test_sim_disturb import ALWAYS
 
 ROOT_CONFIG = "deploy/cell.toml"
@@ -31,35 +31,58 @@ def cfg():
     return load_cell_config(ROOT_CONFIG)
 
 
-@pytest.fixture(scope="module")
-def cell(cfg):
-    return SimCell(cfg.sim)
-
-
 def _nominal(cfg) -> np.ndarray:
     return np.array(cfg.sim.nominal_tool_pose_mm_deg)
 
 
+def _sim_source(cfg, disturbances: DisturbanceConfig | None = None) -> SimSource:
+    if disturbances is not None:
+        cfg = replace(cfg, disturbances=disturbances)
+    source = make_pipeline(cfg, 2, "sim").source
+    assert isinstance(source, SimSource) and source.window_only
+    source.set_scene(None, disturbances is not None, 5)
+    return source
+
+
+def _corner_band(source: SimSource, cfg, offset=(0.0, 0.0)) -> tuple[Band, np.ndarray]:
+    """A band along camera 2's two edges near its corner (as the fast path asks for)."""
+    view = source.cell.camera_view(2, _nominal(cfg), None)
+    c = view.corner_px + np.asarray(offset, float)
+    d = view.edge_dirs_px
+    return Band(np.array([[c + 70 * d[0], c + 160 * d[0]], [c + 70 * d[1], c + 160 * d[1]]]),
+                14.5), c
+
+
 @pytest.mark.parametrize("kind", (None, *KINDS))
-def test_tiles_equal_the_whole_frame_render(cell, cfg, kind):
-    view = cell.camera_view(2, _nominal(cfg), None)
-    active = () if kind is None else Disturber(ALWAYS[kind], seed=5).next_frame(2)
-    scene, look = cell.config.scene(), cell.config.look
-    whole = render_with_noise(view, scene, look, (17, 40), active)
-    cx, cy = np.round(view.corner_px).astype(int)
-    origins = np.array([[cx - 64, cy - 64], [cx - 32, cy], [cx, cy - 32], [cx + 32, cy + 32]])
-    tiles = render_tiles(view, scene, look, origins, 32, (17, 40), active)
-    assert tiles.shape == (4, 32, 32) and tiles.dtype == np.uint8
-    for (x, y), tile in zip(origins, tiles, strict=True):
-        assert np.array_equal(tile, whole[y:y + 32, x:x + 32])
+def test_the_bands_rectangles_equal_the_whole_window(cfg, kind):
+    source = _sim_source(cfg, None if kind is None else ALWAYS[kind])
+    band, c = _corner_band(source, cfg)
+    roi = (int(c[0]) - 160, int(c[1]) - 160, 320, 320)
+    grabbed = source.grab(2, _nominal(cfg), roi, band)
+    assert grabbed.complete is not None and grabbed.origin_px == roi[:2]
+    whole = grabbed.complete()
+    real = np.zeros(whole.shape, bool)
+    for x, y, w, h in band.boxes(roi, source.margin_px):
+        sl = np.s_[y - roi[1]:y - roi[1] + h, x - roi[0]:x - roi[0] + w]
+        assert np.array_equal(grabbed.image[sl], whole[sl])
+        real[sl] = True
+    assert 0.05 < real.mean() < 0.3                        # a small part of the window
+    assert not grabbed.image[~real].any()                  # the rest is not rendered
 
 
-def test_tiles_whose_margin_leaves_the_frame_are_refused(cell, cfg):
-    view = cell.camera_view(1, _nominal(cfg), None)
-    m = exact_margin_px(cell.config.look)
-    with pytest.raises(ValueError, match="inside"):
-        render_tiles(view, cell.config.scene(), cell.config.look, np.array([[m - 1, 100]]), 32,
-                     (0, 0))
+def test_a_band_at_the_frames_border_is_rendered_exactly(cfg):
+    source = _sim_source(cfg, ALWAYS["sparks"])
+    H = source.cell.image_size[1]
+    band = Band(np.array([[[2.0, 40.0], [2.0, 200.0]], [[2.0, H - 3.0], [150.0, H - 3.0]]]), 14.5)
+    for roi in ((-40, 20, 320, 320), (0, H - 300, 320, 320)):
+        grabbed = source.grab(2, _nominal(cfg), roi, band)
+        whole = grabbed.complete()
+        x0, y0 = grabbed.origin_px
+        boxes = band.boxes((x0, y0, *whole.shape[::-1]), source.margin_px)
+        assert boxes
+        for x, y, w, h in boxes:
+            sl = np.s_[y - y0:y - y0 + h, x - x0:x - x0 + w]
+            assert np.array_equal(grabbed.image[sl], whole[sl])
 
 
 def test_band_distances_and_holds_by_hand():
@@ -78,21 +101,35 @@ def test_band_distances_and_holds_by_hand():
         Band(np.zeros((1, 2, 2)), 0.0)
 
 
-def test_band_tiles_hold_every_pixel_within_the_radius():
-    band = Band(np.array([[[160.0, 150.0], [230.0, 290.0]], [[160.0, 150.0], [300.0, 118.0]]]),
-                18.5)
+@pytest.mark.parametrize("segments", [
+    [[[160.0, 150.0], [230.0, 290.0]], [[160.0, 150.0], [300.0, 118.0]]],   # slanted
+    [[[100.0, 100.0], [100.0, 300.0]], [[100.0, 100.0], [330.0, 101.0]]],   # axis-aligned
+    [[[30.0, 20.0], [-20.0, 120.0]], [[200.0, 345.0], [380.0, 400.0]]]])    # leaving the box
+def test_band_boxes_hold_every_pixel_within_the_radius(segments):
+    band = Band(np.array(segments), 14.5)
     box = (40, 30, 320, 320)
-    tiles = band.tiles(box, 32)
+    boxes = band.boxes(box, margin_px=4)
     covered = np.zeros((320, 320), bool)
-    for x, y in tiles - np.array(box[:2]):
-        covered[y:y + 32, x:x + 32] = True
+    for x, y, w, h in boxes:
+        assert box[0] <= x and x + w <= box[0] + 320 and box[1] <= y and y + h <= box[1] + 320
+        covered[y - box[1]:y - box[1] + h, x - box[0]:x - box[0] + w] = True
     ys, xs = np.mgrid[0:320, 0:320]
     pts = np.column_stack([xs.ravel() + box[0], ys.ravel() + box[1]]).astype(float)
     near = np.minimum(band.distance_px(0, pts), band.distance_px(1, pts)) <= band.radius_px
     assert near.any() and np.all(covered.ravel()[near])
-    assert len(tiles) < 40  # far fewer than the window's 100
-    with pytest.raises(ValueError, match="whole number"):
-        band.tiles((0, 0, 100, 96), 32)
+    assert covered.mean() < 0.35                           # far less than the window
+
+
+def test_band_boxes_cut_a_slanted_edge_and_not_a_straight_one():
+    slanted = Band(np.array([[[0.0, 0.0], [150.0, 150.0]]]), 14.5)
+    straight = Band(np.array([[[0.0, 100.0], [200.0, 100.0]]]), 14.5)
+    box = (-50, -50, 400, 400)
+    cut, whole = slanted.boxes(box, 4), slanted.boxes(box, 4, max_pieces=1)
+    assert len(cut) > 1 and len(whole) == 1
+    area = [sum((w + 8) * (h + 8) for _x, _y, w, h in b) for b in (cut, whole)]
+    assert area[0] < 0.7 * area[1]
+    # pixel centres within 14.5 px: x -14..214, y 86..114
+    assert straight.boxes(box, 4) == [(-14, 86, 229, 29)]
 
 
 def _pipelines(cfg, camera: int):
@@ -157,3 +194,17 @@ def test_a_corner_moved_by_a_full_servo_step_is_tracked_not_taken_for_a_jump(cfg
         assert 55.0 < np.hypot(x - x0, y - y0) < 75.0  # beyond the old 2 x 25 px
     else:
         assert reason == "jump"
+
+
+def test_the_fast_path_answers_nearly_every_undisturbed_frame(cfg):
+    """The outlier share an edge shows on clean frames (noise alone) does not decline them:
+    with ``max_outlier_share`` 0.05 about 7 % of such frames were searched again."""
+    pipeline = make_pipeline(cfg, 1, "sim")
+    pipeline.source.set_scene(None, False, 4)
+    start = _nominal(cfg)
+    for i in range(150):  # a slow sweep: a few px per frame
+        rist = start + np.array([2.0 * np.sin(i / 25), 1.5 * np.cos(i / 31), 0, 0, 0,
+                                 0.05 * np.sin(i / 19)])
+        assert pipeline.process(2 * i, rist)[2]
+    t = pipeline.tracker
+    assert t.n_fast >= 145 and t.n_completed <= 3, dict(t.fast_declined)

@@ -19,9 +19,9 @@ Pipeline per pixel centre ``(u, v)`` of the rendered region (section 4's CCD cam
 
 In ROI mode only the window (plus the blur margin) is rendered in full detail; the rest of the
 frame is a coarse (1/8 resolution, noiseless) upsampled fill meant for display only. Inside the
-window the result equals the full-detail frame for the same rng state. :func:`render_tiles`
-renders only some square tiles (the pixels a tracker will read, :mod:`common.vision.band`),
-each equal to the whole frame's pixels.
+window the result equals the full-detail frame for the same rng state, and so does any
+rectangle rendered with :func:`exact_margin_px` around it (the simulated camera renders the
+pixels a tracker will read first that way: ``services.frame_sources.SimSource``).
 """
 
 from __future__ import annotations
@@ -182,43 +182,6 @@ def _detail(view: CameraView, scene: Scene, look: Look, box: tuple[int, ...],
     nx, ny = noise_xy
     noise = view.noise[ny + y0:ny + y0 + h, nx + x0:nx + x0 + w]
     return _sensor(blurred, view.gain[y0:y0 + h, x0:x0 + w], noise, look)
-
-
-def render_tiles(view: CameraView, scene: Scene, look: Look, origins_px: np.ndarray,
-                 tile_px: int, noise_xy: tuple[int, int],
-                 disturbances: Sequence[Disturbance] = ()) -> np.ndarray:
-    """Full-detail uint8 pixels (n, T, T) of n square tiles of side ``T = tile_px`` whose
-    top-left pixels are ``origins_px`` (n, 2) int (x, y), in one pass over all of them.
-
-    Each tile is rendered with :func:`exact_margin_px` around it, the extended tiles stacked
-    into one (n (T + 2M), T + 2M) image: the seams between them lie in the margins, which the
-    blur and the coverage's differences of a tile's own pixels never reach, so every tile pixel
-    equals the whole-frame render's (same ``noise_xy``, the tile-noise offset of
-    :func:`noise_offset`). The extended tiles must lie inside the frame (ValueError).
-    """
-    H, W = view.gain.shape
-    origins = np.asarray(origins_px, dtype=np.int64).reshape(-1, 2)
-    n, T, M = len(origins), int(tile_px), exact_margin_px(look)
-    E = T + 2 * M
-    if n == 0:
-        return np.zeros((0, T, T), np.uint8)
-    if origins.min() < M or (origins[:, 0] + T + M).max() > W or \
-            (origins[:, 1] + T + M).max() > H:
-        raise ValueError(f"tiles of {T} px with their {M} px margin must lie inside the "
-                         f"{W}x{H} frame")
-    ext = [(int(x) - M, int(y) - M) for x, y in origins]  # extended tiles' top-left px
-    rays = np.concatenate([view.rays[y:y + E, x:x + E] for x, y in ext])  # (n E, E, 2)
-    radiance = scene_radiance(view, rays, scene, look, 1.0)
-    for i, (x, y) in enumerate(ext if disturbances else ()):
-        _paint(radiance[i * E:(i + 1) * E], view, x, y, 1, disturbances)
-    m = _blur_margin(look)
-    blurred = cv2.GaussianBlur(radiance, (2 * m + 1, 2 * m + 1), look.blur_sigma_px,
-                               borderType=cv2.BORDER_REFLECT_101).reshape(n, E, E)
-    nx, ny = noise_xy
-    gain = np.stack([view.gain[y:y + T, x:x + T] for x, y in origins.tolist()])
-    noise = np.stack([view.noise[ny + y:ny + y + T, nx + x:nx + x + T]
-                      for x, y in origins.tolist()])
-    return _sensor(blurred[:, M:M + T, M:M + T], gain, noise, look)
 
 
 def _coarse_fill(view: CameraView, scene: Scene, look: Look,

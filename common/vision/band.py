@@ -15,6 +15,7 @@ a partial image is the corner measured from the whole image, bit for bit.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -59,22 +60,44 @@ class Band:
             return False
         return bool(np.all(self.distance_px(k, points_px) <= self.radius_px - reach_px))
 
-    def tiles(self, box_px: tuple[int, int, int, int], tile_px: int) -> np.ndarray:
-        """Top-left corners (n, 2) int of the ``tile_px`` tiles of ``box_px`` (x0, y0, w, h; w
-        and h multiples of ``tile_px``) that hold a point of the band: a tile is taken when its
-        centre is within ``radius + half its diagonal`` of a segment (a superset)."""
+    def boxes(self, box_px: tuple[int, int, int, int], margin_px: int = 0,
+              max_pieces: int = 4) -> list[tuple[int, int, int, int]]:
+        """Rectangles ``(x0, y0, w, h)`` px inside ``box_px`` (x0, y0, w, h) that together hold
+        every pixel of the box within ``radius_px`` of a segment (pixel ``(x, y)`` is centred
+        at ``x, y``).
+
+        Each segment (extent ``dx, dy``) is cut into ``k`` equal pieces and each piece's
+        capsule bounded by a rectangle. Grown by ``margin_px`` on each side (what rendering it
+        exactly costs: the blur's reach, :func:`common.sim.render.exact_margin_px`), the
+        pieces cover ``(dx + k c) (dy / k + c)`` px with ``c = 2 (radius + margin)``, least at
+        ``k = sqrt(dx dy) / c``: the integer next to it, ``1 <= k <= max_pieces``. A slanted
+        edge is cut, an axis-aligned one is not.
+        """
+        c = 2.0 * (self.radius_px + margin_px)
+        out: list[tuple[int, int, int, int]] = []
+        for (ax, ay), (bx, by) in self.segments_px.tolist():
+            dx, dy = abs(bx - ax), abs(by - ay)
+            best = min(range(1, max_pieces + 1), key=lambda k: (dx + k * c) * (dy / k + c))
+            for i in range(best):
+                piece = self._piece_box(ax + (bx - ax) * i / best, ay + (by - ay) * i / best,
+                                        ax + (bx - ax) * (i + 1) / best,
+                                        ay + (by - ay) * (i + 1) / best, box_px)
+                if piece is not None:
+                    out.append(piece)
+        return out
+
+    def _piece_box(self, ax: float, ay: float, bx: float, by: float,
+                   box_px: tuple[int, int, int, int]) -> tuple[int, int, int, int] | None:
+        """The pixels of ``box_px`` whose centres lie in the bounding box of the capsule of
+        radius ``radius_px`` about ``(ax, ay)``-``(bx, by)``; None if none does."""
         x0, y0, w, h = box_px
-        if w % tile_px or h % tile_px:
-            raise ValueError(f"box {box_px} is not a whole number of {tile_px} px tiles")
-        gx, gy = np.meshgrid(x0 + tile_px * np.arange(w // tile_px),
-                             y0 + tile_px * np.arange(h // tile_px))
-        origins = np.column_stack([gx.ravel(), gy.ravel()])
-        centres = origins + 0.5 * (tile_px - 1)
-        reach = self.radius_px + (tile_px - 1) / np.sqrt(2.0)
-        near = np.zeros(len(origins), bool)
-        for k in range(len(self.segments_px)):
-            near |= self.distance_px(k, centres) <= reach
-        return origins[near]
+        r = self.radius_px
+        lx, ly = max(math.ceil(min(ax, bx) - r), x0), max(math.ceil(min(ay, by) - r), y0)
+        hx = min(math.floor(max(ax, bx) + r), x0 + w - 1)
+        hy = min(math.floor(max(ay, by) + r), y0 + h - 1)
+        if hx < lx or hy < ly:
+            return None
+        return lx, ly, hx - lx + 1, hy - ly + 1
 
 
 @dataclass(frozen=True)

@@ -48,11 +48,18 @@ class RefitChecks:
     ``profile_half_width_px`` across the seed's lines: farther moves are the search's job).
     ``min_seed_points``: a reference with fewer samples on an edge (a search that only just
     found the corner, e.g. under a reflection) does not seed the fast path at all.
+
+    ``max_outlier_share`` 0.10 (0.05 until session 6): on undisturbed frames an edge's
+    residuals have heavier tails than the Tukey scale assumes (on average 1.5 % of its ~90
+    samples get weight < 0.5, spread evenly along it), and 0.05 declined 7 % of clean frames
+    (each then a window search, ~4.6 ms). With 0.10 the fast path answers 97 % of the
+    bench's clean frames instead of 91 %, with the same accuracy and no more gross errors
+    under any disturbance (``python -m tests.benchmarks.bench_corners``, the moving sequences).
     """
 
     min_seed_points: int = 40
     min_point_ratio: float = 0.9
-    max_outlier_share: float = 0.05
+    max_outlier_share: float = 0.10
     rms_growth: float = 1.5
     rms_slack_px: float = 0.05
     contrast_tolerance: float = 0.2

@@ -5,7 +5,8 @@ simulated source, window-only, and the tracker), fed the same robot poses (a slo
 few px per frame, the cell's disturbances); the baseline never gives the source a band, so it
 renders the whole 320 px window every frame. Rounds alternate between the two so that the
 shared machine's load falls on both alike. Per frame: process CPU ms (render + track), the
-share of frames whose partial image had to be completed, the tiles rendered, and whether the
+share of frames whose partial image had to be completed, the share of the window rendered
+first (the band's rectangles), and whether the
 corners agree bit for bit.
 
 Run from the repository root::
@@ -26,6 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # run as a script: `tests`
 
+from common.vision.band import Band
 from services.camera_worker import CornerPipeline, make_pipeline
 from services.cellconfig import load_cell_config
 from tests.benchmarks.report import markdown_table, write_section
@@ -60,16 +62,16 @@ def _round(pipes: list[CornerPipeline], first: int, frames: int,
     return 1e3 * (time.process_time() - t0) / (frames * len(pipes)), np.array(out, float)
 
 
-def _tiles_counter(pipes: list[CornerPipeline]) -> list[int]:
+def _pixels_counter() -> list[int]:
+    """Every band's rendered-first pixels (the area of :meth:`Band.boxes`), as they are made."""
     counts: list[int] = []
-    for p in pipes:
-        inner = p.source._band_tiles
+    inner = Band.boxes
 
-        def counted(band, box, inner=inner):
-            tiles = inner(band, box)
-            counts.append(-1 if tiles is None else len(tiles))
-            return tiles
-        p.source._band_tiles = counted
+    def counted(self, box, margin_px=0, max_pieces=4):
+        boxes = inner(self, box, margin_px, max_pieces)
+        counts.append(sum(w * h for _x, _y, w, h in boxes))
+        return boxes
+    Band.boxes = counted
     return counts
 
 
@@ -81,7 +83,8 @@ def main() -> int:
     cv2.setNumThreads(1)
     nominal = np.array(load_cell_config(CONFIG).sim.nominal_tool_pose_mm_deg)
     band, whole = _pipelines(True), _pipelines(False)
-    tiles = _tiles_counter(band)
+    pixels = _pixels_counter()
+    window_px = int(np.prod(band[0].tracker.params.window_px))
     ms = {"band": [], "whole": []}
     same = True
     for r in range(args.rounds):
@@ -92,14 +95,13 @@ def main() -> int:
         same &= bool(np.array_equal(ca, cb, equal_nan=True))
     frames = args.rounds * args.frames * 4
     completed = sum(p.tracker.n_completed for p in band)
-    partial = [t for t in tiles if t >= 0]
     rows = [["whole window (baseline)", frames, f"{np.median(ms['whole']):.2f}",
-             f"{min(ms['whole']):.2f}", "100 of 100", "-"],
+             f"{min(ms['whole']):.2f}", "100 %", "-"],
             ["band first", frames, f"{np.median(ms['band']):.2f}", f"{min(ms['band']):.2f}",
-             f"{np.median(partial):.0f} of 100" if partial else "-",
+             f"{100 * np.median(pixels) / window_px:.0f} %" if pixels else "-",
              f"{100.0 * completed / frames:.1f} %"]]
     table = markdown_table(["frames rendered", "frames", "CPU ms per frame (median of rounds)",
-                            "best round", "tiles rendered first", "completed"], rows)
+                            "best round", "window rendered first (median)", "completed"], rows)
     saving = 1.0 - np.median(ms["band"]) / np.median(ms["whole"])
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     body = (f"The camera worker's pipeline in one process (`{CONFIG}`, disturbances on, a slow "
