@@ -134,6 +134,12 @@ class Vec(Spec):
     description: str = ""
 
     def check(self, name: str, value: Any) -> tuple[float, ...]:
+        if type(value) in (list, tuple) and len(value) == self.length \
+                and all(type(v) is float for v in value):  # the decoded case: no names made
+            out = tuple(value)
+            if all(map(math.isfinite, out)) or (self.allow_nan
+                                                and not any(map(math.isinf, out))):
+                return out
         if type(value) not in (list, tuple) and (isinstance(value, str | bytes | Mapping)
                                                  or not hasattr(value, "__len__")):
             raise _type_error(name, f"an array of {self.length} floats", value)
@@ -288,6 +294,8 @@ def message_type(cls: type) -> type:
     """Class decorator of a message type: a frozen, keyword-only dataclass with field specs."""
     cls = dataclasses.dataclass(frozen=True, kw_only=True)(cls)
     cls._FIELD_SPECS = tuple((f.name, f.metadata["spec"]) for f in dataclasses.fields(cls))
+    cls._FIELD_NAMES = frozenset(name for name, _ in cls._FIELD_SPECS)
+    cls._REQUIRED = frozenset(cls.required_fields())
     return cls
 
 
@@ -339,9 +347,9 @@ class Message:
     @classmethod
     def from_dict(cls, obj: Mapping[str, Any]) -> Self:
         """Build from a decoded map; unknown keys are ignored (senders may add fields)."""
-        names = {name for name, _ in _specs(cls)}
-        missing = sorted(n for n in cls.required_fields() if n not in obj)
-        if missing:
+        names, required = cls.__dict__["_FIELD_NAMES"], cls.__dict__["_REQUIRED"]
+        if not required <= obj.keys():
+            missing = sorted(n for n in required if n not in obj)
             raise MessageError(f"{cls.__name__}: missing field(s) {missing}")
         return cls(**{k: v for k, v in obj.items() if k in names})
 

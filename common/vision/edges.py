@@ -138,11 +138,11 @@ def fit_line_tls(xy: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.
     ``phi = 0.5 atan2(2 Sxy, Sxx - Syy)``.
     """
     if weights is None:
-        c = xy.mean(axis=0)
+        c = np.add.reduce(xy, axis=0) / len(xy)  # xy.mean(axis=0) without its wrapper
         d = xy - c
         S = d.T @ d
     else:
-        c = weights @ xy / weights.sum()
+        c = weights @ xy / np.add.reduce(weights)
         d = xy - c
         S = (d * weights[:, None]).T @ d
     phi = 0.5 * np.arctan2(2.0 * S[0, 1], S[0, 0] - S[1, 1])
