@@ -219,6 +219,9 @@ def _check_key(name: str, key: Any) -> str:
     return key
 
 
+_MAP_INT = Int(lo=-(2**63), hi=UINT64_MAX)  # a map's integer values
+
+
 @dataclasses.dataclass(frozen=True)
 class Map(Spec):
     """A map with string keys; values are integers if ``int_values``, else plain data."""
@@ -231,8 +234,10 @@ class Map(Spec):
             raise _type_error(name, "a map with string keys", value)
         if not self.int_values:
             return _check_plain(name, value, 0)
-        as_int = Int(lo=-(2**63), hi=UINT64_MAX)
-        return {_check_key(name, k): as_int.check(f"{name}.{k}", v) for k, v in value.items()}
+        lo, hi = _MAP_INT.lo, _MAP_INT.hi
+        if all(type(k) is str and type(v) is int and lo <= v <= hi for k, v in value.items()):
+            return dict(value)  # the common case, without a name made per entry
+        return {_check_key(name, k): _MAP_INT.check(f"{name}.{k}", v) for k, v in value.items()}
 
     def schema(self) -> dict[str, Any]:
         if self.int_values:

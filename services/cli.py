@@ -26,6 +26,17 @@ cycle's work at a time; BLAS/OpenMP thread pools only add contention and CPU (me
 camera worker's frame costs 3.4 ms of CPU with them, 2.8 ms without). Set before numpy loads;
 a value already in the environment wins."""
 
+ZENOH_RUNTIME_ENV = ("ZENOH_RUNTIME", "(rx: (handover: app), tx: (handover: app), "
+                     "net: (handover: app), acc: (handover: app))")
+"""Zenoh's async work on one thread per service: by default a session runs five Tokio
+runtimes (rx with two workers, tx, net, acceptor, application), and a message received wakes
+several of them. The cell's messages are small and few (a few hundred a second per service),
+and on this two-core machine every wake-up is paid cold (docs/BENCHMARKS.md, wake-ups): with
+the runtimes handed over to the application runtime's one worker a subscriber spent about
+12 % less CPU per state, and the whole cell 0.04-0.07 cores less (cell load, the
+`ZENOH_RUNTIME one thread` rows). Zenoh reads it when the first session opens; a value already
+in the environment wins."""
+
 # subcommand -> (module under `services`, one-line help); `ibvs --help` shows them in this order.
 COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("services.render", "render one simulated camera frame to a PNG"),
@@ -72,6 +83,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     name, rest = argv[0], argv[1:]
     for var in SINGLE_THREAD_ENV:
         os.environ.setdefault(var, "1")
+    os.environ.setdefault(*ZENOH_RUNTIME_ENV)
     if name not in COMMANDS:
         print(f"ibvs: error: unknown command {name!r}; run `ibvs --help` for the list",
               file=sys.stderr)

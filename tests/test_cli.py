@@ -1,5 +1,6 @@
 """The `ibvs` console script: help, unknown commands, one-line errors."""
 
+import os
 import subprocess
 import sys
 
@@ -33,3 +34,33 @@ def test_demo_refuses_bad_arguments_before_starting_anything(capsys, tmp_path):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and expected in err[0], err
     assert not (tmp_path / "d.mcap").exists()
+
+
+_SESSION_UNDER_CLI_ENV = """
+import os, sys, threading
+from services import cli
+try:
+    cli.main(["render", "--help"])
+except SystemExit:
+    pass
+from services.bus import Bus, BusConfig
+got = threading.Event()
+with Bus("clienv", "probe", BusConfig(listen=("tcp/127.0.0.1:0",))) as bus:
+    bus.subscribe_raw("probe/x", lambda _s: got.set())
+    bus.session.put(bus.key("probe/x"), b"1")
+    ok = got.wait(20.0)
+print("RESULT", os.environ.get("ZENOH_RUNTIME"), ok)
+"""
+
+
+def test_services_run_zenoh_on_one_runtime_thread_unless_told_otherwise():
+    """The runtime string the services set parses (a malformed one makes Zenoh panic when the
+    first session opens) and a session under it delivers; a value set by the user is kept."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    for user, expected in ((None, cli.ZENOH_RUNTIME_ENV[1]), ("(rx: (worker_threads: 1))",
+                                                              "(rx: (worker_threads: 1))")):
+        run_env = env if user is None else {**env, "ZENOH_RUNTIME": user}
+        out = subprocess.run([sys.executable, "-c", _SESSION_UNDER_CLI_ENV], env=run_env,
+                             capture_output=True, text=True, timeout=60, check=False)
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert out.stdout.strip().splitlines()[-1] == f"RESULT {expected} True"
