@@ -32,9 +32,10 @@ ZENOH_RUNTIME_ENV = ("ZENOH_RUNTIME", "(rx: (handover: app), tx: (handover: app)
 runtimes (rx with two workers, tx, net, acceptor, application), and a message received wakes
 several of them. The cell's messages are small and few (a few hundred a second per service),
 and on this two-core machine every wake-up is paid cold (docs/BENCHMARKS.md, wake-ups): with
-the runtimes handed over to the application runtime's one worker a subscriber spent about
-12 % less CPU per state, and the whole cell 0.04-0.07 cores less (cell load, the
-`ZENOH_RUNTIME one thread` rows). Zenoh reads it when the first session opens; a value already
+the runtimes handed over to the application runtime's one worker a subscriber spends 10 %
+(a camera worker's) to 35 % (a no-op callback) less CPU per state received
+(`tests/benchmarks/bench_wakeup.py`), and the whole cell took 0.04-0.07 cores less (cell load,
+the `ZENOH_RUNTIME one thread` rows). Zenoh reads it when the first session opens; a value already
 in the environment wins."""
 
 # subcommand -> (module under `services`, one-line help); `ibvs --help` shows them in this order.

@@ -9,8 +9,9 @@ Two measurements, run from the repository root::
 * the CPU a process spends per ``robot/state`` it receives over Zenoh on loopback at the
   cell's rate (83 per second): a subscriber with a no-op callback on the raw sample, one that
   decodes it (``Bus.subscribe``), and one that also hands every second state to a waiting
-  main thread, as a camera worker does (``services.camera_worker.LatestSlot``), side by side
-  in the same run. CPU from ``psutil`` (user + system of the whole child process).
+  main thread, as a camera worker does (``services.camera_worker.LatestSlot``), each under
+  the Zenoh runtime the services set and under Zenoh's default, side by side in the same run.
+  CPU from ``psutil`` (user + system of the whole child process).
 
 Writes the ``wakeup`` section of docs/BENCHMARKS.md.
 """
@@ -35,6 +36,7 @@ sys.path.insert(0, str(ROOT))  # run as a script: make `tests` importable
 from common.messages import RobotState  # noqa: E402
 from services.bus import Bus, BusConfig  # noqa: E402
 from services.camera_worker import LatestSlot  # noqa: E402
+from services.cli import ZENOH_RUNTIME_ENV  # noqa: E402
 from tests.benchmarks.bench_bus import end, free_endpoint, publish_at  # noqa: E402
 from tests.benchmarks.report import markdown_table, write_section  # noqa: E402
 
@@ -43,6 +45,8 @@ STATE = RobotState(ipoc=1000, rist=(1.0,) * 6, rsol=(2.0,) * 6, delay=0, status=
 KINDS = {"raw": "no-op callback on the raw sample",
          "decode": "callback decodes it (Bus.subscribe)",
          "camera": "decodes, every 2nd to a waiting main thread (camera worker)"}
+RUNTIMES = {"one thread": ZENOH_RUNTIME_ENV[1], "Zenoh's default": None}  # services.cli's
+REPEATS = 2  # subscribers of each kind and runtime
 
 
 def decode_after_sleep_us(gap_s: float, n: int) -> float:
@@ -81,22 +85,35 @@ def _cpu_s(proc: psutil.Process) -> float:
     return t.user + t.system
 
 
-def receive_costs(duration_s: float) -> dict[str, float]:
-    """CPU us per state received, per kind of subscriber, all fed by one publisher."""
+def _spawn(kind: str, ep: str, runtime: str | None) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if runtime is not None:
+        env["ZENOH_RUNTIME"] = runtime
+    return subprocess.Popen([sys.executable, __file__, "--child", kind, "--ep", ep], cwd=ROOT,
+                            env=env, start_new_session=True)
+
+
+def receive_costs(duration_s: float) -> dict[tuple[str, str], list[float]]:
+    """CPU us per state received, per (kind of subscriber, Zenoh runtime), ``REPEATS`` of
+    each, all fed by one publisher at once."""
     ep = free_endpoint()
     with Bus("wakeup", "pub", BusConfig(listen=(ep,))) as bus:
         pub = bus.publisher(RobotState, realtime=True)
-        kids = {k: subprocess.Popen([sys.executable, __file__, "--child", k, "--ep", ep],
-                                    cwd=ROOT, start_new_session=True) for k in KINDS}
+        kids = {(k, rt, i): _spawn(k, ep, RUNTIMES[rt])
+                for k in KINDS for rt in RUNTIMES for i in range(REPEATS)}
         try:
-            if not bus.wait_for_alive([f"sub-{k}" for k in kids], timeout_s=30.0):
+            if not bus.wait_for_alive({f"sub-{k}" for k in KINDS}, timeout_s=30.0):
                 raise SystemExit("bench_wakeup: the subscriber processes did not come up "
                                  "within 30 s")
-            procs = {k: psutil.Process(p.pid) for k, p in kids.items()}
-            publish_at(pub, 83.3, 2.0)  # warm-up: every subscriber matched and running
-            before = {k: _cpu_s(p) for k, p in procs.items()}
+            publish_at(pub, 83.3, 3.0)  # warm-up: every subscriber matched and running
+            procs = {key: psutil.Process(p.pid) for key, p in kids.items()}
+            before = {key: _cpu_s(p) for key, p in procs.items()}
             sent, _hz = publish_at(pub, 1.0 / 0.012, duration_s)
-            return {k: 1e6 * (_cpu_s(p) - before[k]) / sent for k, p in procs.items()}
+            out: dict[tuple[str, str], list[float]] = {}
+            for (k, rt, _i), p in procs.items():
+                out.setdefault((k, rt), []).append(1e6 * (_cpu_s(p) - before[(k, rt, _i)])
+                                                   / sent)
+            return out
         finally:
             for p in kids.values():
                 end(p)
@@ -115,7 +132,8 @@ def main() -> int:
                                                                   1000),
                                     ("after a 12 ms sleep (one cycle)", 0.012, 300))]
     costs = receive_costs(args.seconds)
-    rows = [[KINDS[k], f"{v:.0f}", f"{v * 83.3e-6:.3f}"] for k, v in costs.items()]
+    rows = [[KINDS[k], rt, " / ".join(f"{v:.0f}" for v in vs), f"{np.mean(vs) * 83.3e-6:.3f}"]
+            for (k, rt), vs in costs.items()]
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     body = ("Work that runs once per 12 ms cycle starts cold (caches, branch predictors, the "
             "VM's idle vCPU): the same code costs several times its cost in a loop. That is "
@@ -123,8 +141,13 @@ def main() -> int:
             "why every message a service receives each cycle counts.\n\n"
             + markdown_table(["RobotState.decode", "thread CPU us (median)"], decode)
             + f"\n\nReceiving `robot/state` at 83 per second over Zenoh on loopback, "
-              f"{args.seconds:.0f} s, three subscriber processes side by side:\n\n"
-            + markdown_table(["subscriber", "CPU us per state", "cores at 83 Hz"], rows)
+              f"{args.seconds:.0f} s, {len(KINDS) * len(RUNTIMES) * REPEATS} subscriber "
+              f"processes side by side ({REPEATS} of each): under the runtime the services "
+              f"set (`services.cli.ZENOH_RUNTIME_ENV`, every runtime handed over to the "
+              f"application runtime's one worker) and under Zenoh's default (five runtimes, "
+              f"rx with two workers):\n\n"
+            + markdown_table(["subscriber", "Zenoh runtime", "CPU us per state (each process)",
+                              "cores at 83 Hz (mean)"], rows)
             + f"\n\nLoad average at the end (1, 5, 15 min): {load} on 2 cores.\n")
     path = write_section("wakeup", "Cold wake-ups: a cycle's work out of a loop", body,
                          command="python tests/benchmarks/bench_wakeup.py")
