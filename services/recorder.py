@@ -50,6 +50,7 @@ from services.bus import Bus
 log = logging.getLogger(__name__)
 
 FLUSH_INTERVAL_S = 1.0
+BATCH_S = 0.01  # the writer wakes once per this, not per message (Recorder._batch)
 METADATA_NAME = "ibvs.recorder"
 RAW_ENCODING = "application/octet-stream"
 _STOP = object()
@@ -264,20 +265,38 @@ class Recorder:
             self._error = exc
             log.exception("writer thread failed")
 
+    def _batch(self, timeout_s: float) -> list[Any]:
+        """The queued samples: waits up to ``timeout_s`` for a first one, then ``BATCH_S``
+        for the rest of its cycle's, and takes everything queued by then (empty on timeout).
+
+        One wake-up per batch rather than per message: a cycle's dozen messages come within
+        a few ms, and on the test machine every wake-up is paid cold (docs/ARCHITECTURE.md)."""
+        try:
+            batch = [self._queue.get(timeout=timeout_s)]
+        except queue.Empty:
+            return []
+        if batch[0] is not _STOP:
+            time.sleep(BATCH_S)
+        while True:
+            try:
+                batch.append(self._queue.get_nowait())
+            except queue.Empty:
+                return batch
+
     def _loop(self) -> None:
         f = self._open()
         opened = last_flush = time.monotonic()
-        while True:
+        stopping = False
+        while not stopping:
             timeout = max(0.0, last_flush + self.cfg.flush_s - time.monotonic())
-            try:
-                item = self._queue.get(timeout=timeout)
-            except queue.Empty:
-                item = None
-            if item is _STOP:
-                break
-            if item is not None:
+            for item in self._batch(timeout):
+                if item is _STOP:
+                    stopping = True
+                    break
                 key, t_ns, data = item
                 f.write(key, t_ns, data, self.totals.setdefault(key, KeyStats()))
+            if stopping:
+                break
             now = time.monotonic()
             if now - last_flush >= self.cfg.flush_s:
                 f.flush()
