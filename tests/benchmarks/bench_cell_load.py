@@ -577,6 +577,21 @@ the adapter sleeping to each cycle's start instead of spinning its last 1 ms too
 against 0.151 (under SCHED_FIFO the spin never yields), its start lag 249 / 596 us (p50 /
 p99) against 17 / 185 us, 0 late either way; `--spin-ms` defaults to 0 since (the run of it
 shown is the second of two; the first: 0 late, p99 0.76 ms).
+Session 6, the CPU: 0b0af90 renders the fast path's band as a rectangle or two per edge
+instead of 32 px tiles and lets the fast path keep fits with up to 10 % outliers per edge
+(5 % declined 7 % of clean frames on noise alone, each a window search); d4d5efc makes
+decoding cheaper; 0262330 runs Zenoh's runtimes on one thread per service (`ZENOH_RUNTIME`:
+the `ZENOH_RUNTIME one thread` rows are d4d5efc with it set in the environment, alternating
+with the same code without); ab46a5d has the recorder write in batches. `1e10d1b` rows are
+the code before the session, run from a worktree with the same model, alternating with the
+session's code in the same window (A/B 6a-6h). Cameras 5.6-6.4 -> 4.6-5.2 ms per frame with
+0b0af90 (6a, 6b), the whole cell 1.42-1.47 -> 1.29-1.33 cores (6a-6d, loaded windows);
+the one-thread runtime 1.19 / 1.20 against 1.23 / 1.27 (6e, 6f). At ab46a5d (6g, 6h): 0.99 /
+1.03 cores against 1.22 / 1.36, cameras 3.6-3.9 against 4.7-5.8 ms per frame, the recorder
+0.050 / 0.054 against 0.069 / 0.074, servo holds 205 / 228 against 560 / 969; then `normal`
+1.04 and `hog-rt50` 1.04 in a loaded window (load 7.6-8.3). Late: 0 and 1 (rt50), 0
+(hog-rt50), 9 (normal). Why the cell costs more than its parts (a camera frame 3.6-3.9 ms here
+against about 2 ms in bench_camera_frame's loop): `python tests/benchmarks/bench_wakeup.py`.
 
 {summary}
 
