@@ -28,15 +28,20 @@ a value already in the environment wins."""
 
 ZENOH_RUNTIME_ENV = ("ZENOH_RUNTIME", "(rx: (handover: app), tx: (handover: app), "
                      "net: (handover: app), acc: (handover: app))")
-"""Zenoh's async work on one thread per service: by default a session runs five Tokio
-runtimes (rx with two workers, tx, net, acceptor, application), and a message received wakes
-several of them. The cell's messages are small and few (a few hundred a second per service),
-and on this two-core machine every wake-up is paid cold (docs/BENCHMARKS.md, wake-ups): with
-the runtimes handed over to the application runtime's one worker a subscriber spends 10 %
-(a camera worker's) to 35 % (a no-op callback) less CPU per state received
-(`tests/benchmarks/bench_wakeup.py`), and the whole cell took 0.04-0.07 cores less (cell load,
-the `ZENOH_RUNTIME one thread` rows). Zenoh reads it when the first session opens; a value already
-in the environment wins."""
+ONE_ZENOH_THREAD_COMMANDS = frozenset({"camera-worker", "record", "sim-world"})
+"""Zenoh's async work on one thread for the services off the 12 ms deadline path: by default
+a session runs five Tokio runtimes (rx with two workers, tx, net, acceptor, application), and
+a message received wakes several of them. Those services only receive many small messages
+(a camera worker every state, the recorder every message), and on this two-core machine every
+wake-up is paid cold (docs/BENCHMARKS.md, wake-ups): with the runtimes handed over to the
+application runtime's one worker a subscriber spends 10 % (a camera worker's) to 35 % (a
+no-op callback) less CPU per state received (`tests/benchmarks/bench_wakeup.py`). The
+robot-adapter and the fusion-servo keep Zenoh's default: with every service on one thread the
+cell took 0.04-0.07 cores less, but a 10-minute rt50 run had 33 late cycles in 50,001 (in a
+window with 86 stalls of the virtual CPUs over 5 ms) against 1 with the default runtimes
+(27 such stalls) (cell load, the `ZENOH_RUNTIME one thread` and `10 min` rows): not proven a
+cost, not worth the risk on the deadline path. Set before the session opens (Zenoh reads it
+then); a value already in the environment wins."""
 
 # subcommand -> (module under `services`, one-line help); `ibvs --help` shows them in this order.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -84,7 +89,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     name, rest = argv[0], argv[1:]
     for var in SINGLE_THREAD_ENV:
         os.environ.setdefault(var, "1")
-    os.environ.setdefault(*ZENOH_RUNTIME_ENV)
+    if name in ONE_ZENOH_THREAD_COMMANDS:
+        os.environ.setdefault(*ZENOH_RUNTIME_ENV)
     if name not in COMMANDS:
         print(f"ibvs: error: unknown command {name!r}; run `ibvs --help` for the list",
               file=sys.stderr)

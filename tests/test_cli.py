@@ -40,7 +40,7 @@ _SESSION_UNDER_CLI_ENV = """
 import os, sys, threading
 from services import cli
 try:
-    cli.main(["render", "--help"])
+    cli.main([sys.argv[1], "--help"])
 except SystemExit:
     pass
 from services.bus import Bus, BusConfig
@@ -53,14 +53,19 @@ print("RESULT", os.environ.get("ZENOH_RUNTIME"), ok)
 """
 
 
-def test_services_run_zenoh_on_one_runtime_thread_unless_told_otherwise():
-    """The runtime string the services set parses (a malformed one makes Zenoh panic when the
-    first session opens) and a session under it delivers; a value set by the user is kept."""
+def test_services_off_the_deadline_path_run_zenoh_on_one_thread_unless_told_otherwise():
+    """The runtime string those services set parses (a malformed one makes Zenoh panic when
+    the first session opens) and a session under it delivers; the robot-adapter and the
+    fusion-servo keep Zenoh's default; a value set by the user is kept."""
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
-    for user, expected in ((None, cli.ZENOH_RUNTIME_ENV[1]), ("(rx: (worker_threads: 1))",
-                                                              "(rx: (worker_threads: 1))")):
-        run_env = env if user is None else {**env, "ZENOH_RUNTIME": user}
-        out = subprocess.run([sys.executable, "-c", _SESSION_UNDER_CLI_ENV], env=run_env,
-                             capture_output=True, text=True, timeout=60, check=False)
+    user = "(rx: (worker_threads: 1))"
+    cases = [(cmd, None, cli.ZENOH_RUNTIME_ENV[1]) for cmd in sorted(cli.ONE_ZENOH_THREAD_COMMANDS)]
+    cases += [("robot-adapter", None, "None"), ("fusion-servo", None, "None"),
+              ("camera-worker", user, user)]
+    for command, set_by_user, expected in cases:
+        run_env = env if set_by_user is None else {**env, "ZENOH_RUNTIME": set_by_user}
+        out = subprocess.run([sys.executable, "-c", _SESSION_UNDER_CLI_ENV, command],
+                             env=run_env, capture_output=True, text=True, timeout=60,
+                             check=False)
         assert out.returncode == 0, out.stderr[-2000:]
-        assert out.stdout.strip().splitlines()[-1] == f"RESULT {expected} True"
+        assert out.stdout.strip().splitlines()[-1] == f"RESULT {expected} True", command

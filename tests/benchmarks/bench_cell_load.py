@@ -592,6 +592,13 @@ the one-thread runtime 1.19 / 1.20 against 1.23 / 1.27 (6e, 6f). At ab46a5d (6g,
 1.04 and `hog-rt50` 1.04 in a loaded window (load 7.6-8.3). Late: 0 and 1 (rt50), 0
 (hog-rt50), 9 (normal). Why the cell costs more than its parts (a camera frame 3.6-3.9 ms here
 against about 2 ms in bench_camera_frame's loop): `python tests/benchmarks/bench_wakeup.py`.
+The 10-minute rt50 run at ab46a5d (every service on one Zenoh thread) had 33 late and 28
+skipped in 50,001 cycles, 1.12 cores, memory flat (cameras 131 -> 131 MiB, recorder 37 -> 40:
+the MCAP index, see above), in a window of 86 VM stalls over 5 ms and 11 over 10 ms (load 7.3);
+the same code with Zenoh's default runtimes everywhere (`ZENOH_RUNTIME` set to it, the run
+after, `--no-write`, load 1.5) had 1 late and 5 skipped, 1.02 cores (27 and 3 stalls). Two
+windows, not an A/B, but the deadline path is not worth the risk: from the next revision only
+the camera workers, the recorder and sim-world run Zenoh on one thread.
 
 {summary}
 

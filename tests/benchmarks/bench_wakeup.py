@@ -10,7 +10,8 @@ Two measurements, run from the repository root::
   cell's rate (83 per second): a subscriber with a no-op callback on the raw sample, one that
   decodes it (``Bus.subscribe``), and one that also hands every second state to a waiting
   main thread, as a camera worker does (``services.camera_worker.LatestSlot``), each under
-  the Zenoh runtime the services set and under Zenoh's default, side by side in the same run.
+  the Zenoh runtime the camera workers, recorder and sim-world set
+  (``services.cli.ZENOH_RUNTIME_ENV``) and under Zenoh's default, side by side in the same run.
   CPU from ``psutil`` (user + system of the whole child process).
 
 Writes the ``wakeup`` section of docs/BENCHMARKS.md.
@@ -45,7 +46,7 @@ STATE = RobotState(ipoc=1000, rist=(1.0,) * 6, rsol=(2.0,) * 6, delay=0, status=
 KINDS = {"raw": "no-op callback on the raw sample",
          "decode": "callback decodes it (Bus.subscribe)",
          "camera": "decodes, every 2nd to a waiting main thread (camera worker)"}
-RUNTIMES = {"one thread": ZENOH_RUNTIME_ENV[1], "Zenoh's default": None}  # services.cli's
+RUNTIMES = {"one thread": ZENOH_RUNTIME_ENV[1], "Zenoh's default": None}
 REPEATS = 2  # subscribers of each kind and runtime
 
 
@@ -142,10 +143,10 @@ def main() -> int:
             + markdown_table(["RobotState.decode", "thread CPU us (median)"], decode)
             + f"\n\nReceiving `robot/state` at 83 per second over Zenoh on loopback, "
               f"{args.seconds:.0f} s, {len(KINDS) * len(RUNTIMES) * REPEATS} subscriber "
-              f"processes side by side ({REPEATS} of each): under the runtime the services "
-              f"set (`services.cli.ZENOH_RUNTIME_ENV`, every runtime handed over to the "
-              f"application runtime's one worker) and under Zenoh's default (five runtimes, "
-              f"rx with two workers):\n\n"
+              f"processes side by side ({REPEATS} of each): under the runtime the services off "
+              f"the deadline path set (`services.cli.ZENOH_RUNTIME_ENV`, every runtime "
+              f"handed over to the application runtime's one worker) and under Zenoh's "
+              f"default (five runtimes, rx with two workers):\n\n"
             + markdown_table(["subscriber", "Zenoh runtime", "CPU us per state (each process)",
                               "cores at 83 Hz (mean)"], rows)
             + f"\n\nLoad average at the end (1, 5, 15 min): {load} on 2 cores.\n")
