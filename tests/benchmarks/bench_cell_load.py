@@ -598,7 +598,9 @@ the MCAP index, see above), in a window of 86 VM stalls over 5 ms and 11 over 10
 the same code with Zenoh's default runtimes everywhere (`ZENOH_RUNTIME` set to it, the run
 after, `--no-write`, load 1.5) had 1 late and 5 skipped, 1.02 cores (27 and 3 stalls). Two
 windows, not an A/B, but the deadline path is not worth the risk: from the next revision only
-the camera workers, the recorder and sim-world run Zenoh on one thread.
+the camera workers, the recorder and sim-world run Zenoh on one thread. At that revision,
+c825288 (quieter windows, load 1.2 and 5.8): rt50 0.90 and 0.85 cores, 0 and 0 late, 1 and 3
+skipped, p99 at the adapter 0.67 and 0.56 ms, cameras 3.0-3.4 ms per frame.
 
 {summary}
 
