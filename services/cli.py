@@ -34,8 +34,9 @@ a session runs five Tokio runtimes (rx with two workers, tx, net, acceptor, appl
 a message received wakes several of them. Those services only receive many small messages
 (a camera worker every state, the recorder every message), and on this two-core machine every
 wake-up is paid cold (docs/BENCHMARKS.md, wake-ups): with the runtimes handed over to the
-application runtime's one worker a subscriber spends 10 % (a camera worker's) to 35 % (a
-no-op callback) less CPU per state received (`tests/benchmarks/bench_wakeup.py`). The
+application runtime's one worker a subscriber spends 10-15 % (a camera worker's) to 25-35 %
+(a no-op callback) less CPU per state received (`tests/benchmarks/bench_wakeup.py`, a loaded
+and a quiet run). The
 robot-adapter and the fusion-servo keep Zenoh's default: with every service on one thread the
 cell took 0.04-0.07 cores less, but a 10-minute rt50 run had 33 late cycles in 50,001 (in a
 window with 86 stalls of the virtual CPUs over 5 ms) against 1 with the default runtimes

@@ -12,7 +12,7 @@ window (``Grabbed.origin_px`` says where it lies in the frame) and computes noth
 otherwise the rest of the frame is a cheap coarse fill. Given also a ``band``
 (:meth:`common.vision.tracker.CornerTracker.fast_band`: the pixels the tracker's fast path
 reads), it renders first only a rectangle or two per edge that hold the band
-(:meth:`~common.vision.band.Band.boxes`: about a seventh of the window) and hands out a partial
+(:meth:`~common.vision.band.Band.boxes`: about a ninth of the window) and hands out a partial
 image with a ``complete`` callback that renders the window (same pixels: same noise and
 disturbances); the tracker calls it only when the fast path cannot answer from the band.
 """

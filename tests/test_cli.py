@@ -43,13 +43,20 @@ try:
     cli.main([sys.argv[1], "--help"])
 except SystemExit:
     pass
+import socket
 from services.bus import Bus, BusConfig
+with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
 got = threading.Event()
-with Bus("clienv", "probe", BusConfig(listen=("tcp/127.0.0.1:0",))) as bus:
-    bus.subscribe_raw("probe/x", lambda _s: got.set())
-    bus.session.put(bus.key("probe/x"), b"1")
-    ok = got.wait(20.0)
-print("RESULT", os.environ.get("ZENOH_RUNTIME"), ok)
+with Bus("clienv", "a", BusConfig(listen=(ep,))) as a, \
+        Bus("clienv", "b", BusConfig(connect=(ep,))) as b:  # over TCP: rx and tx run
+    a.subscribe_raw("probe/x", lambda _s: got.set())
+    for _ in range(200):  # until the subscription has reached b (at most 20 s)
+        b.session.put(b.key("probe/x"), b"1")
+        if got.wait(0.1):
+            break
+print("RESULT", os.environ.get("ZENOH_RUNTIME"), got.is_set())
 """
 
 

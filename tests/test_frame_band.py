@@ -120,6 +120,16 @@ def test_band_boxes_hold_every_pixel_within_the_radius(segments):
     assert covered.mean() < 0.35                           # far less than the window
 
 
+def test_band_boxes_hold_a_pixel_exactly_the_radius_from_an_end():
+    # 37.5 - 14.5 = 23: an integer pixel on the capsule's boundary; with the end recomputed
+    # as a + (b - a) 3 / 3 it came out a rounding step inside and the pixel was lost
+    band = Band(np.array([[[98.91951494972766, 236.52861102852128], [37.5, 90.5]]]), 14.5)
+    boxes = band.boxes((-100, -100, 600, 600), margin_px=4)
+    assert len(boxes) == 3
+    for x, y in ((23.0, 90.5), (52.0, 90.5), (37.5, 76.0), (37.5, 105.0)):
+        assert any(bx <= x < bx + w and by <= y < by + h for bx, by, w, h in boxes), (x, y)
+
+
 def test_band_boxes_cut_a_slanted_edge_and_not_a_straight_one():
     slanted = Band(np.array([[[0.0, 0.0], [150.0, 150.0]]]), 14.5)
     straight = Band(np.array([[[0.0, 100.0], [200.0, 100.0]]]), 14.5)

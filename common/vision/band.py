@@ -15,6 +15,7 @@ a partial image is the corner measured from the whole image, bit for bit.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -78,10 +79,11 @@ class Band:
         for (ax, ay), (bx, by) in self.segments_px.tolist():
             dx, dy = abs(bx - ax), abs(by - ay)
             best = min(range(1, max_pieces + 1), key=lambda k: (dx + k * c) * (dy / k + c))
-            for i in range(best):
-                piece = self._piece_box(ax + (bx - ax) * i / best, ay + (by - ay) * i / best,
-                                        ax + (bx - ax) * (i + 1) / best,
-                                        ay + (by - ay) * (i + 1) / best, box_px)
+            # the ends exactly (b is not a + (b - a) k / k in floating point)
+            ends = [(ax + (bx - ax) * i / best, ay + (by - ay) * i / best)
+                    for i in range(best)] + [(bx, by)]
+            for (px, py), (qx, qy) in itertools.pairwise(ends):
+                piece = self._piece_box(px, py, qx, qy, box_px)
                 if piece is not None:
                     out.append(piece)
         return out

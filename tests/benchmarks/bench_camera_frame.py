@@ -62,17 +62,26 @@ def _round(pipes: list[CornerPipeline], first: int, frames: int,
     return 1e3 * (time.process_time() - t0) / (frames * len(pipes)), np.array(out, float)
 
 
-def _pixels_counter() -> list[int]:
-    """Every band's rendered-first pixels (the area of :meth:`Band.boxes`), as they are made."""
-    counts: list[int] = []
+def _boxes_recorder() -> list[tuple[tuple[int, int, int, int], list]]:
+    """Every band's window and rectangles (:meth:`Band.boxes`), as they are made."""
+    made: list[tuple[tuple[int, int, int, int], list]] = []
     inner = Band.boxes
 
-    def counted(self, box, margin_px=0, max_pieces=4):
+    def recorded(self, box, margin_px=0, max_pieces=4):
         boxes = inner(self, box, margin_px, max_pieces)
-        counts.append(sum(w * h for _x, _y, w, h in boxes))
+        made.append((box, boxes))
         return boxes
-    Band.boxes = counted
-    return counts
+    Band.boxes = recorded
+    return made
+
+
+def _share_rendered_first(box: tuple[int, int, int, int], boxes: list) -> float:
+    """The share of the window's pixels in the union of the rectangles (margins not counted)."""
+    x0, y0, w, h = box
+    mask = np.zeros((h, w), bool)
+    for x, y, bw, bh in boxes:
+        mask[y - y0:y - y0 + bh, x - x0:x - x0 + bw] = True
+    return float(mask.mean())
 
 
 def main() -> int:
@@ -83,8 +92,7 @@ def main() -> int:
     cv2.setNumThreads(1)
     nominal = np.array(load_cell_config(CONFIG).sim.nominal_tool_pose_mm_deg)
     band, whole = _pipelines(True), _pipelines(False)
-    pixels = _pixels_counter()
-    window_px = int(np.prod(band[0].tracker.params.window_px))
+    made = _boxes_recorder()
     ms = {"band": [], "whole": []}
     same = True
     for r in range(args.rounds):
@@ -95,13 +103,15 @@ def main() -> int:
         same &= bool(np.array_equal(ca, cb, equal_nan=True))
     frames = args.rounds * args.frames * 4
     completed = sum(p.tracker.n_completed for p in band)
+    shares = [_share_rendered_first(box, boxes) for box, boxes in made]
     rows = [["whole window (baseline)", frames, f"{np.median(ms['whole']):.2f}",
              f"{min(ms['whole']):.2f}", "100 %", "-"],
             ["band first", frames, f"{np.median(ms['band']):.2f}", f"{min(ms['band']):.2f}",
-             f"{100 * np.median(pixels) / window_px:.0f} %" if pixels else "-",
+             f"{100 * np.median(shares):.0f} %" if shares else "-",
              f"{100.0 * completed / frames:.1f} %"]]
     table = markdown_table(["frames rendered", "frames", "CPU ms per frame (median of rounds)",
-                            "best round", "window rendered first (median)", "completed"], rows)
+                            "best round", "window rendered first (median, no margins)",
+                            "completed"], rows)
     saving = 1.0 - np.median(ms["band"]) / np.median(ms["whole"])
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     body = (f"The camera worker's pipeline in one process (`{CONFIG}`, disturbances on, a slow "

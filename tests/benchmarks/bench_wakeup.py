@@ -20,6 +20,7 @@ Writes the ``wakeup`` section of docs/BENCHMARKS.md.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import signal
 import subprocess
@@ -62,19 +63,20 @@ def decode_after_sleep_us(gap_s: float, n: int) -> float:
     return 1e6 * float(np.median(times))
 
 
-def child(kind: str, ep: str) -> int:
+def child(kind: str, ep: str, name: str) -> int:
     """Subscribe to ``robot/state`` on ``ep`` until SIGTERM, as ``kind`` says."""
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with Bus("wakeup", f"sub-{kind}", BusConfig(connect=(ep,)), alive=False) as bus:
+    with Bus("wakeup", name, BusConfig(connect=(ep,)), alive=False) as bus:
         slot = LatestSlot()
+        received = itertools.count()
         if kind == "raw":
             bus.subscribe_raw(RobotState.KEY, lambda _s: None)
         elif kind == "decode":
             bus.subscribe(RobotState.KEY, RobotState, lambda _m, _k: None)
-        else:
+        else:  # every second state received (the bench's all have one ipoc)
             bus.subscribe(RobotState.KEY, RobotState,
-                          lambda m, _k: slot.put(m) if m.ipoc % 2 == 0 else None)
+                          lambda m, _k: slot.put(m) if next(received) % 2 == 0 else None)
         bus.declare_alive()  # seen once subscribed
         while not stop.is_set():
             slot.take(0.1)
@@ -86,12 +88,17 @@ def _cpu_s(proc: psutil.Process) -> float:
     return t.user + t.system
 
 
-def _spawn(kind: str, ep: str, runtime: str | None) -> subprocess.Popen:
+def _name(kind: str, runtime: str, i: int) -> str:
+    return f"sub-{kind}-{list(RUNTIMES).index(runtime)}-{i}"
+
+
+def _spawn(kind: str, ep: str, runtime: str, i: int) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
-    if runtime is not None:
-        env["ZENOH_RUNTIME"] = runtime
-    return subprocess.Popen([sys.executable, __file__, "--child", kind, "--ep", ep], cwd=ROOT,
-                            env=env, start_new_session=True)
+    if RUNTIMES[runtime] is not None:
+        env["ZENOH_RUNTIME"] = RUNTIMES[runtime]
+    return subprocess.Popen([sys.executable, __file__, "--child", kind, "--ep", ep, "--name",
+                             _name(kind, runtime, i)], cwd=ROOT, env=env,
+                            start_new_session=True)
 
 
 def receive_costs(duration_s: float) -> dict[tuple[str, str], list[float]]:
@@ -100,13 +107,13 @@ def receive_costs(duration_s: float) -> dict[tuple[str, str], list[float]]:
     ep = free_endpoint()
     with Bus("wakeup", "pub", BusConfig(listen=(ep,))) as bus:
         pub = bus.publisher(RobotState, realtime=True)
-        kids = {(k, rt, i): _spawn(k, ep, RUNTIMES[rt])
+        kids = {(k, rt, i): _spawn(k, ep, rt, i)
                 for k in KINDS for rt in RUNTIMES for i in range(REPEATS)}
         try:
-            if not bus.wait_for_alive({f"sub-{k}" for k in KINDS}, timeout_s=30.0):
+            if not bus.wait_for_alive({_name(*key) for key in kids}, timeout_s=30.0):
                 raise SystemExit("bench_wakeup: the subscriber processes did not come up "
                                  "within 30 s")
-            publish_at(pub, 83.3, 3.0)  # warm-up: every subscriber matched and running
+            publish_at(pub, 83.3, 3.0)  # warm-up: every subscriber is up (alive once subscribed)
             procs = {key: psutil.Process(p.pid) for key, p in kids.items()}
             before = {key: _cpu_s(p) for key, p in procs.items()}
             sent, _hz = publish_at(pub, 1.0 / 0.012, duration_s)
@@ -124,10 +131,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--child", choices=list(KINDS))
     ap.add_argument("--ep")
+    ap.add_argument("--name", help="a child's service name")
     ap.add_argument("--seconds", type=float, default=30.0, help="publishing time")
     args = ap.parse_args()
     if args.child:
-        return child(args.child, args.ep)
+        return child(args.child, args.ep, args.name)
     decode = [[label, f"{decode_after_sleep_us(gap, n):.1f}"]
               for label, gap, n in (("back to back", 0.0, 3000), ("after a 1 ms sleep", 0.001,
                                                                   1000),
