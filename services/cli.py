@@ -36,13 +36,12 @@ a message received wakes several of them. Those services only receive many small
 wake-up is paid cold (docs/BENCHMARKS.md, wake-ups): with the runtimes handed over to the
 application runtime's one worker a subscriber spends 10-15 % (a camera worker's) to 25-35 %
 (a no-op callback) less CPU per state received (`tests/benchmarks/bench_wakeup.py`, a loaded
-and a quiet run). The
-robot-adapter and the fusion-servo keep Zenoh's default: with every service on one thread the
-cell took 0.04-0.07 cores less, but a 10-minute rt50 run had 33 late cycles in 50,001 (in a
-window with 86 stalls of the virtual CPUs over 5 ms) against 1 with the default runtimes
-(27 such stalls) (cell load, the `ZENOH_RUNTIME one thread` and `10 min` rows): not proven a
-cost, not worth the risk on the deadline path. Set before the session opens (Zenoh reads it
-then); a value already in the environment wins."""
+and a quiet run). The robot-adapter and the fusion-servo keep Zenoh's default: with every
+service on one thread the cell took 0.04-0.07 cores less, but a 10-minute rt50 run had 33
+late cycles in 50,001 (in a window with 86 stalls of the virtual CPUs over 5 ms) against 1
+with the default runtimes (27 such stalls) (cell load, the `ZENOH_RUNTIME one thread` and
+`10 min` rows): not proven a cost, not worth the risk on the deadline path. Set before the
+session opens (Zenoh reads it then); a value already in the environment wins."""
 
 # subcommand -> (module under `services`, one-line help); `ibvs --help` shows them in this order.
 COMMANDS: dict[str, tuple[str, str]] = {

@@ -286,16 +286,13 @@ class Recorder:
     def _loop(self) -> None:
         f = self._open()
         opened = last_flush = time.monotonic()
-        stopping = False
-        while not stopping:
+        while True:
             timeout = max(0.0, last_flush + self.cfg.flush_s - time.monotonic())
-            for item in self._batch(timeout):
-                if item is _STOP:
-                    stopping = True
-                    break
-                key, t_ns, data = item
+            batch = self._batch(timeout)
+            stop = _STOP in batch
+            for key, t_ns, data in batch[:batch.index(_STOP)] if stop else batch:
                 f.write(key, t_ns, data, self.totals.setdefault(key, KeyStats()))
-            if stopping:
+            if stop:
                 break
             now = time.monotonic()
             if now - last_flush >= self.cfg.flush_s:

@@ -70,9 +70,9 @@ class Band:
         Each segment (extent ``dx, dy``) is cut into ``k`` equal pieces and each piece's
         capsule bounded by a rectangle. Grown by ``margin_px`` on each side (what rendering it
         exactly costs: the blur's reach, :func:`common.sim.render.exact_margin_px`), the
-        pieces cover ``(dx + k c) (dy / k + c)`` px with ``c = 2 (radius + margin)``, least at
-        ``k = sqrt(dx dy) / c``: the integer next to it, ``1 <= k <= max_pieces``. A slanted
-        edge is cut, an axis-aligned one is not.
+        pieces cover ``(dx + k c) (dy / k + c)`` px with ``c = 2 (radius + margin)`` (least near
+        ``k = sqrt(dx dy) / c``); the ``1 <= k <= max_pieces`` that covers the fewest is taken.
+        A slanted edge is cut, an axis-aligned one is not.
         """
         c = 2.0 * (self.radius_px + margin_px)
         out: list[tuple[int, int, int, int]] = []

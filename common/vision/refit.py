@@ -50,11 +50,12 @@ class RefitChecks:
     found the corner, e.g. under a reflection) does not seed the fast path at all.
 
     ``max_outlier_share`` 0.10 (0.05 until session 6): on undisturbed frames an edge's
-    residuals have heavier tails than the Tukey scale assumes (on average 1.5 % of its ~90
-    samples get weight < 0.5, spread evenly along it), and 0.05 declined 7 % of clean frames
-    (each then a window search, ~4.6 ms). With 0.10 the fast path answers 97 % of the
-    bench's clean frames instead of 91 %, with the same accuracy and no more gross errors
-    under any disturbance (``python -m tests.benchmarks.bench_corners``, the moving sequences).
+    residuals have heavier tails than the Tukey scale assumes, and 0.05 declined frames on
+    noise alone, each then a window search (tests/test_frame_band.py: 141 of 150 clean
+    frames answered at 0.05; the test asks for at least 145). With 0.10 the fast path
+    answers 97 % of the bench's clean frames instead of 91 %, with the same accuracy and no
+    more gross errors under any disturbance (``python -m tests.benchmarks.bench_corners``,
+    the moving sequences).
     """
 
     min_seed_points: int = 40
